@@ -1,0 +1,209 @@
+"""``longdpm`` command line. Imports are lazy so ``longdpm --help`` stays fast and torch-free.
+
+User errors (LongdpmError) print one line and exit 1; anything else writes the traceback to a log file and
+points to it (exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+
+from pipeline.errors import LongdpmError
+
+DEMO_DIR = "longdpm-demo"
+
+
+def _add_run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE.yaml", help="YAML with stage -> params")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="stage.param=value",
+                   help="override one param (repeatable), e.g. --set chunk.length=16")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="longdpm", description="Long-range 4D reconstruction from MCAP video logs "
+                                 "(chunk -> predict -> register -> associate -> fuse).")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="run (or resume) the pipeline on one log")
+    p.add_argument("input", help="input .mcap log")
+    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (reused: fresh units are kept)")
+    p.add_argument("--predictor", help="local predictor (same as --set predict.predictor=NAME)")
+    p.add_argument("--image-topic")
+    p.add_argument("--depth-topic")
+    p.add_argument("--calibration-topic")
+    p.add_argument("--device", default="cpu", help="torch device for predictors (not hashed)")
+    p.add_argument("--summary-json", metavar="FILE", help="write per-stage executed/cached/seconds/outputs")
+    p.add_argument("--progress", choices=["auto", "on", "off"], default="auto")
+    _add_run_args(p)
+
+    p = sub.add_parser("status", help="fresh / stale / missing per stage, with the cause")
+    p.add_argument("run_dir")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("export", help="export camera poses")
+    p.add_argument("run_dir")
+    p.add_argument("--tum", required=True, metavar="FILE", help="TUM file: t tx ty tz qx qy qz qw (camera-to-world)")
+
+    p = sub.add_parser("eval", help="ATE / RPE against ground truth (a run dir, or two TUM files)")
+    p.add_argument("run_dir", nargs="?")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--gt-tum", metavar="GT.txt")
+    p.add_argument("--est-tum", metavar="EST.txt")
+    p.add_argument("--se3", action="store_true", help="SE(3) alignment (metric RGB-D) instead of Sim(3)")
+
+    p = sub.add_parser("synth", help="generate a synthetic dynamic scene with ground truth")
+    p.add_argument("out", help="output .mcap")
+    p.add_argument("--scene", choices=["kubric", "odyssey", "driving"], default="kubric")
+    p.add_argument("--frames", type=int, default=120)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--width", type=int, default=192)
+    p.add_argument("--height", type=int, default=144)
+    p.add_argument("--image-format", choices=["jpeg", "png"], default="jpeg")
+    p.add_argument("--no-depth", action="store_true", help="omit the sensor depth topic (a monocular log)")
+
+    p = sub.add_parser("config", help="configuration")
+    csub = p.add_subparsers(dest="config_command", required=True)
+    show = csub.add_parser("show", help="print every stage's params with values and descriptions")
+    show.add_argument("--json", action="store_true")
+    _add_run_args(show)
+
+    p = sub.add_parser("demo", help="synthesise a scene, run everything, evaluate, print a table")
+    p.add_argument("--out", default=DEMO_DIR, help=f"demo folder (default ./{DEMO_DIR})")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(COMMANDS[args.command](args) or 0)
+    except LongdpmError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("interrupted: committed units are kept; rerun the same command to resume", file=sys.stderr)
+        return 130
+    except Exception:  # noqa: BLE001 - internal failure: keep the traceback, point to it
+        log_dir = Path(getattr(args, "out", None) or getattr(args, "run_dir", None) or tempfile.gettempdir())
+        if not log_dir.is_dir():
+            log_dir = Path(tempfile.gettempdir())
+        log_dir = log_dir / "logs" if log_dir.name != "logs" else log_dir
+        log_dir.mkdir(parents=True, exist_ok=True)
+        path = log_dir / f"crash-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.log"
+        path.write_text(f"argv: {sys.argv}\n\n{traceback.format_exc()}")
+        print(f"internal error: {sys.exc_info()[1]!r}; traceback in {path}. Committed units are kept; "
+              "rerun the same command to resume, and report the log if it persists", file=sys.stderr)
+        return 2
+
+
+def cmd_run(args) -> int:
+    from pipeline.params import Runtime
+    from workflows import local
+
+    overrides = list(args.overrides)
+    if args.predictor:
+        overrides.append(f"predict.predictor={args.predictor}")
+    for flag, key in (("image_topic", "image_topic"), ("depth_topic", "depth_topic"),
+                      ("calibration_topic", "calibration_topic")):
+        if getattr(args, flag):
+            overrides.append(f"source.{key}={json.dumps(getattr(args, flag))}")
+    rs = local.setup(args.input, args.out, args.config, overrides)
+    summary = local.run(rs, Runtime(device=args.device, progress=args.progress))
+    print(f"outputs in {rs.store.root} (open fuse/video/world.mcap in Foxglove with "
+          "workflows/layouts/world.json); peak RSS {summary['peak_rss_mb']:.0f} MB")
+    if args.summary_json:
+        from pipeline.atomic import write_text_atomic
+
+        write_text_atomic(args.summary_json, json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_status(args) -> int:
+    from workflows import local
+
+    rs = local.setup_from_run_dir(args.run_dir)
+    planned = local.plan_all(rs, local.n_chunks(rs.store))
+    rows = {}
+    for stage in local.STAGES:
+        units = planned.get(stage.name)
+        if units is None:
+            rows[stage.name] = {"state": "missing", "cause": "upstream chunk not computed", "units": 0}
+            continue
+        bad = [u for u in units if u.state != "fresh"]
+        state = "fresh" if not bad else ("missing" if all(u.state == "missing" for u in bad) else "stale")
+        rows[stage.name] = {"state": state, "cause": bad[0].cause if bad else "", "units": len(units),
+                            "not_fresh": len(bad)}
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for name, r in rows.items():
+            extra = f" ({r['cause']}; {r.get('not_fresh', 0)}/{r['units']} units)" if r["state"] != "fresh" else \
+                f" ({r['units']} units)"
+            print(f"{name}: {r['state']}{extra}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from workflows.evaluate import export_tum
+
+    n = export_tum(args.run_dir, args.tum)
+    print(f"wrote {n} poses to {args.tum}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from workflows.evaluate import evaluate_run, evaluate_tum_files, format_metrics
+
+    if args.gt_tum or args.est_tum:
+        if not (args.gt_tum and args.est_tum):
+            raise LongdpmError("pass both --gt-tum GT.txt and --est-tum EST.txt")
+        metrics = evaluate_tum_files(args.gt_tum, args.est_tum, "se3" if args.se3 else "sim3")
+    elif args.run_dir:
+        metrics = evaluate_run(args.run_dir, "se3" if args.se3 else "sim3")
+    else:
+        raise LongdpmError("pass a RUN_DIR, or --gt-tum GT.txt --est-tum EST.txt")
+    print(json.dumps(metrics) if args.json else format_metrics(metrics))
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from stages.synth.writer import synthesize
+
+    info = synthesize(args.out, args.scene, args.frames, args.seed, args.width, args.height,
+                      image_format=args.image_format, sensor_depth=not args.no_depth)
+    print(f"wrote {args.out}: {args.frames} frames of {args.scene} at {args.width}x{args.height} "
+          f"in {info.get('seconds', 0):.1f} s ({info.get('fps', 0):.0f} frames/s)")
+    return 0
+
+
+def cmd_config(args) -> int:
+    from pipeline import config as config_mod
+    from workflows.graph import sections
+
+    params = config_mod.resolve(sections(), args.config, args.overrides)
+    desc = config_mod.describe(params)
+    if args.json:
+        print(json.dumps(desc, indent=2))
+        return 0
+    for section, items in desc.items():
+        print(f"{section}:")
+        for name, d in items.items():
+            print(f"  {name} = {json.dumps(d['value'])}  # {d['description']}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from workflows.demo import run_demo
+
+    run_demo(Path(args.out))
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "status": cmd_status, "export": cmd_export, "eval": cmd_eval, "synth": cmd_synth,
+            "config": cmd_config, "demo": cmd_demo}

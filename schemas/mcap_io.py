@@ -1,0 +1,126 @@
+"""Writing and reading the MCAP files longdpm produces: Foxglove protobuf, JSON and ``longdpm.tensor`` channels.
+
+:class:`McapArtifactWriter` records provenance (stage, fingerprint, params) as an MCAP metadata record so any
+intermediate opened in Foxglove says what made it. Atomicity is the store's job: write into a staging path.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Iterator
+
+from mcap.decoder import DecoderFactory
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+from mcap_protobuf.schema import register_schema as register_protobuf_schema
+from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
+from schemas import topics
+from schemas.tensor import MESSAGE_ENCODING as TENSOR_ENCODING
+from schemas.tensor import decode_tensor, encode_tensor
+
+
+class _JsonAndTensorDecoderFactory(DecoderFactory):
+    """mcap ships no JSON decoder; ``longdpm.tensor`` is ours."""
+
+    def decoder_for(self, message_encoding, schema):
+        if message_encoding == "json":
+            return lambda data: json.loads(data)
+        if message_encoding == TENSOR_ENCODING:
+            return decode_tensor
+        return None
+
+
+DECODER_FACTORIES = [ProtobufDecoderFactory(), Ros2DecoderFactory(), _JsonAndTensorDecoderFactory()]
+_JSON_SCHEMA = json.dumps({"type": "object"}).encode()
+
+
+class McapArtifactWriter:
+    """Context manager writing one MCAP with lazily registered channels.
+
+    Usage::
+
+        with McapArtifactWriter(path, provenance={...}) as w:
+            w.protobuf(topics.WORLD_CLOUD, msg, log_time_ns)
+            w.tensor(topics.WORLD_POINTS, array, log_time_ns, frame=3)
+            w.json(topics.GT_OBJECTS, {"objects": [...]}, log_time_ns)
+    """
+
+    def __init__(self, path: str | Path, provenance: dict[str, Any] | None = None, compression: str = "zstd"):
+        self._fh = open(path, "wb")
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+        self._w = Writer(self._fh, compression=comp)
+        self._w.start(profile="", library="longdpm")
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._json_schema: int | None = None
+        if provenance is not None:
+            self._w.add_metadata(topics.PROVENANCE_METADATA,
+                                 {k: v if isinstance(v, str) else json.dumps(v, sort_keys=True)
+                                  for k, v in provenance.items()})
+
+    def __enter__(self) -> "McapArtifactWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.finish()
+        else:
+            self._fh.close()
+
+    def finish(self) -> None:
+        """Write the summary and index (a file without them is not a complete artifact) and close."""
+        if not self._fh.closed:
+            self._w.finish()
+            self._fh.close()
+
+    def protobuf(self, topic: str, msg, log_time_ns: int) -> None:
+        name = msg.DESCRIPTOR.full_name
+        if topic not in self._channels:
+            if name not in self._schemas:
+                self._schemas[name] = register_protobuf_schema(self._w, type(msg))
+            self._channels[topic] = self._w.register_channel(topic, "protobuf", self._schemas[name])
+        self._add(topic, msg.SerializeToString(), log_time_ns)
+
+    def json(self, topic: str, obj: dict, log_time_ns: int) -> None:
+        if topic not in self._channels:
+            if self._json_schema is None:
+                self._json_schema = self._w.register_schema("longdpm.Json", "jsonschema", _JSON_SCHEMA)
+            self._channels[topic] = self._w.register_channel(topic, "json", self._json_schema)
+        self._add(topic, json.dumps(obj, sort_keys=True).encode(), log_time_ns)
+
+    def tensor(self, topic: str, array, log_time_ns: int, **meta: Any) -> None:
+        if topic not in self._channels:
+            self._channels[topic] = self._w.register_channel(topic, TENSOR_ENCODING, 0)
+        self._add(topic, encode_tensor(array, **meta), log_time_ns)
+
+    def _add(self, topic: str, data: bytes, log_time_ns: int) -> None:
+        t = int(log_time_ns)
+        self._w.add_message(self._channels[topic], log_time=t, publish_time=t, data=data)
+
+
+def open_reader(fh):
+    """An MCAP reader that decodes protobuf, ROS 2 CDR, JSON and ``longdpm.tensor`` messages."""
+    return make_reader(fh, decoder_factories=DECODER_FACTORIES)
+
+
+def iter_decoded(path: str | Path, topics_: list[str], start_ns: int | None = None,
+                 end_ns: int | None = None) -> Iterator[tuple[str, int, Any]]:
+    """Yield ``(topic, log_time_ns, decoded)`` in log-time order for ``start_ns <= t <= end_ns`` (index-backed)."""
+    with open(path, "rb") as fh:
+        reader = open_reader(fh)
+        end = None if end_ns is None else end_ns + 1  # mcap's end_time is exclusive
+        for _schema, channel, message, decoded in reader.iter_decoded_messages(
+                topics=topics_, start_time=start_ns, end_time=end, log_time_order=True):
+            yield channel.topic, message.log_time, decoded
+
+
+def read_provenance(path: str | Path) -> dict[str, str]:
+    """The ``longdpm.provenance`` metadata record of an MCAP we wrote ({} if absent)."""
+    with open(path, "rb") as fh:
+        for record in open_reader(fh).iter_metadata():
+            if record.name == topics.PROVENANCE_METADATA:
+                return dict(record.metadata)
+    return {}

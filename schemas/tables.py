@@ -1,0 +1,114 @@
+"""Parquet table schemas. Every table carries ``longdpm.schema`` and ``longdpm.schema_version`` metadata.
+
+Pose-like columns: ``translation`` (3 float64) and ``quat_xyzw`` (4 float64) of the transform named in the
+table's ``longdpm.convention`` metadata (e.g. ``T_world_cam``: camera-to-world, OpenCV optical camera).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.errors import ArtifactError
+
+SCHEMA_VERSION = "1"
+
+_vec3 = pa.list_(pa.float64(), 3)
+_quat = pa.list_(pa.float64(), 4)
+_mat3 = pa.list_(pa.float64(), 9)
+
+SCHEMAS: dict[str, tuple[pa.Schema, str]] = {
+    "frames": (pa.schema([("frame", pa.int32()), ("log_time_ns", pa.int64())]), "frame index -> log time"),
+    "chunks": (pa.schema([("chunk", pa.int32()), ("start_frame", pa.int32()), ("end_frame", pa.int32()),
+                          ("start_log_time_ns", pa.int64()), ("end_log_time_ns", pa.int64())]),
+               "inclusive frame ranges"),
+    "cameras": (pa.schema([("frame", pa.int32()), ("log_time_ns", pa.int64()), ("translation", _vec3),
+                           ("quat_xyzw", _quat), ("K", _mat3)]), "T_chunk_cam, K row-major pixels"),
+    "pair_transforms": (pa.schema([
+        ("pair", pa.int32()), ("chunk_a", pa.int32()), ("chunk_b", pa.int32()), ("method", pa.string()),
+        ("fallback_level", pa.int8()), ("fallback_reason", pa.string()), ("scale", pa.float64()),
+        ("quat_xyzw", _quat), ("translation", _vec3), ("overlap_frames", pa.int32()),
+        ("n_anchors", pa.int64()), ("n_supports", pa.int64()), ("residual_before", pa.float64()),
+        ("residual_after", pa.float64()), ("inlier_ratio", pa.float64())]),
+        "S_a_b: similarity mapping chunk b's frame into chunk a's (p_a = s R p_b + t)"),
+    "matches": (pa.schema([("pair", pa.int32()), ("track_a", pa.int64()), ("track_b", pa.int64()),
+                           ("cost", pa.float64()), ("distance_rel", pa.float64())]),
+                "track ids are chunk * 2^32 + pixel index of the chunk's reference frame"),
+    "poses": (pa.schema([("frame", pa.int32()), ("log_time_ns", pa.int64()), ("chunk", pa.int32()),
+                         ("translation", _vec3), ("quat_xyzw", _quat)]), "T_world_cam"),
+    "chunk_to_world": (pa.schema([("chunk", pa.int32()), ("scale", pa.float64()), ("quat_xyzw", _quat),
+                                  ("translation", _vec3)]), "S_world_chunk (p_world = s R p_chunk + t)"),
+}
+
+
+def _fixed(values: np.ndarray, width: int) -> pa.Array:
+    flat = pa.array(np.ascontiguousarray(values, dtype=np.float64).reshape(-1))
+    return pa.FixedSizeListArray.from_arrays(flat, width)
+
+
+def make_table(name: str, columns: dict[str, Any], **meta: str) -> pa.Table:
+    """Build a table of schema ``name`` from numpy/list columns; (N, k) arrays fill fixed-size list columns."""
+    schema, convention = SCHEMAS[name]
+    arrays = []
+    for f in schema:
+        if f.name not in columns:
+            raise KeyError(f"table {name} needs column {f.name}")
+        v = columns[f.name]
+        if pa.types.is_fixed_size_list(f.type):
+            arrays.append(_fixed(np.asarray(v), f.type.list_size))
+        else:
+            arrays.append(pa.array(v, type=f.type))
+    md = {"longdpm.schema": name, "longdpm.schema_version": SCHEMA_VERSION, "longdpm.convention": convention, **meta}
+    return pa.Table.from_arrays(arrays, schema=schema).replace_schema_metadata(md)
+
+
+def write_table(path: str | Path, table: pa.Table) -> None:
+    """Write into a staging folder (the store makes the unit atomic)."""
+    pq.write_table(table, str(path), compression="zstd")
+
+
+def read_table(path: str | Path, name: str) -> pa.Table:
+    """Read and check schema name, version and columns; a clear error otherwise."""
+    try:
+        table = pq.read_table(str(path))
+    except (OSError, pa.ArrowInvalid) as e:
+        raise ArtifactError(f"{path} is not a readable Parquet file ({e}); rerun `longdpm run` to rebuild it") from e
+    md = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    if md.get("longdpm.schema") != name or md.get("longdpm.schema_version") != SCHEMA_VERSION:
+        raise ArtifactError(f"{path} holds table {md.get('longdpm.schema')!r} v{md.get('longdpm.schema_version')}, "
+                            f"expected {name!r} v{SCHEMA_VERSION}; rerun `longdpm run` to rebuild it")
+    expected = SCHEMAS[name][0]
+    if table.schema.remove_metadata() != expected:
+        raise ArtifactError(f"{path} does not match the {name} schema; rerun `longdpm run` to rebuild it")
+    return table
+
+
+def column(table: pa.Table, name: str) -> np.ndarray:
+    """A column as numpy; fixed-size list columns come back as (N, k)."""
+    col = table.column(name).combine_chunks()
+    if pa.types.is_fixed_size_list(col.type):
+        return col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), col.type.list_size)
+    return col.to_numpy(zero_copy_only=False)
+
+
+def pose_columns(T: np.ndarray) -> dict[str, np.ndarray]:
+    """(N, 4, 4) rigid transforms -> translation (N, 3) and quat_xyzw (N, 4) columns."""
+    from schemas.geometry_np import matrix_to_quat_xyzw
+
+    return {"translation": T[:, :3, 3], "quat_xyzw": matrix_to_quat_xyzw(T[:, :3, :3])}
+
+
+def poses_from_columns(table: pa.Table) -> np.ndarray:
+    """Inverse of :func:`pose_columns`: (N, 4, 4)."""
+    from schemas.geometry_np import quat_xyzw_to_matrix
+
+    t, q = column(table, "translation"), column(table, "quat_xyzw")
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    if len(t):
+        T[:, :3, :3] = quat_xyzw_to_matrix(q)
+        T[:, :3, 3] = t
+    return T

@@ -1,0 +1,84 @@
+"""predict: run the frozen local predictor on one chunk; store the (i, t) maps downstream needs."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+
+from pipeline.errors import InputError
+from pipeline.params import StageParams
+from pipeline.stage import ArtifactSpec, Resources, Stage, StageContext
+from schemas.pairs import required_pairs
+from schemas.tables import column, read_table
+from stages.predictors.oracle import OracleParams
+
+
+class PredictParams(StageParams):
+    predictor: Literal["oracle"] = "oracle"
+    """Which local predictor runs on each chunk (pluggable by name)."""
+    oracle: OracleParams = OracleParams()
+    """Params of the simulated `oracle` predictor (used when predictor=oracle)."""
+    preview_points: int = 4000
+    """Points per frame in the Foxglove preview cloud of pointmaps.mcap."""
+
+    def hashed(self) -> dict[str, Any]:
+        # Only the selected predictor's params change results.
+        d = self.model_dump(mode="json")
+        return {"predictor": self.predictor, self.predictor: d[self.predictor], "preview_points": self.preview_points}
+
+
+def make_predictor(params: PredictParams):
+    if params.predictor == "oracle":
+        from stages.predictors.oracle import OraclePredictor
+
+        return OraclePredictor(params.oracle)
+    raise ValueError(params.predictor)
+
+
+def chunk_ranges(ctx: StageContext) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
+    """frame log times (N,), and the inclusive frame range of every chunk."""
+    frames = read_table(ctx.input("chunk", "video", "frames.parquet"), "frames")
+    chunks = read_table(ctx.input("chunk", "video", "chunks.parquet"), "chunks")
+    ranges = list(zip(column(chunks, "start_frame").astype(int), column(chunks, "end_frame").astype(int)))
+    return column(frames, "log_time_ns").astype(np.int64), column(frames, "frame").astype(int), ranges
+
+
+class PredictStage(Stage):
+    name = "predict"
+    version = "1"
+    Params = PredictParams
+    upstream = ("chunk",)
+    unit_kind = "chunk"
+    resources = Resources(cpu=1, gpu=1)
+    outputs = {"pointmaps": ArtifactSpec("pointmaps.mcap", "mcap", "P_i(t), C_i(t) in the chunk frame + previews"),
+               "cameras": ArtifactSpec("cameras.parquet", "parquet", "T_chunk_cam and K per frame")}
+
+    def run(self, ctx: StageContext) -> dict:
+        from stages.io.pointmaps import write_prediction
+        from stages.io.source_log import SourceLog
+        from stages.predictors.base import ChunkInput, validate_prediction
+
+        p: PredictParams = ctx.params
+        times, _, ranges = chunk_ranges(ctx)
+        k = ctx.index
+        s, e = ranges[k]
+        log = SourceLog(ctx.source.path, ctx.source.image_topic, ctx.source.depth_topic,
+                        ctx.source.calibration_topic)
+        frames = log.read_frames(int(times[s]), int(times[e]))
+        if len(frames) != e - s + 1:
+            raise InputError(f"{ctx.source.path}: read {len(frames)} frames for chunk {k}, expected {e - s + 1}; "
+                             "the log changed since chunking, rerun `longdpm run`")
+        depth = [f.depth_m for f in frames]
+        Ks = [f.K for f in frames]
+        chunk = ChunkInput(chunk=k, frames=np.arange(s, e + 1), log_time_ns=times[s:e + 1],
+                           rgb=np.stack([f.rgb for f in frames]),
+                           depth_m=None if any(d is None for d in depth) else np.stack(depth),
+                           K=None if any(K_ is None for K_ in Ks) else np.stack(Ks), source_path=ctx.source.path)
+        pairs = required_pairs(ranges[k], ranges[k - 1] if k > 0 else None,
+                               ranges[k + 1] if k + 1 < len(ranges) else None)
+        pred = make_predictor(p).predict(chunk, pairs)
+        validate_prediction(pred, chunk, pairs, p.predictor)
+        write_prediction(ctx.out / "pointmaps.mcap", ctx.out / "cameras.parquet", chunk, pred, pairs,
+                         ctx.provenance(self.name), p.preview_points)
+        return {"pairs": len(pairs), "frames": [s, e]}

@@ -1,0 +1,218 @@
+"""``oracle``: a simulated frozen local predictor built from the log's ground truth (/gt/ channels).
+
+It produces the exact V-DPM output contract with errors structured the way real feed-forward predictors err,
+so that registration and association benchmarks measure something. The error model, per chunk k with frames
+s_k..e_k (u_tau = (tau - s_k) / (S - 1) in [0, 1] is the position inside the chunk):
+
+1. Frame and scale. Points are expressed in the chunk's first camera and multiplied by a random chunk scale
+   sigma_k (log-uniform in ``scale_range``): chunks only agree up to Sim(3).
+2. Camera pose error E_tau, a rigid random walk that starts at the identity at s_k and grows with tau
+   (``pose_rot_deg``, ``pose_trans_rel`` per frame step). It moves source frame tau's whole point map with the
+   predicted camera, as a real predictor's geometry and pose are coupled.
+3. Depth error along each camera ray, relative to depth: a spatially smooth random field (``field_std``,
+   correlation length ~ image width / ``field_cells``) that evolves with AR(1) coefficient ``field_rho`` from
+   frame to frame (correlated in space and time), plus i.i.d. noise (``iid_std``), plus a chunk scale drift
+   epsilon_k * u_tau (``scale_drift``), all multiplied by an end-of-chunk factor 1 + ``edge_boost`` *
+   (2 |u_tau - 1/2|)^2, and extra noise near occlusion boundaries (``boundary_std``).
+4. Moving objects: each dynamic object o gets a chunk-dependent rigid error, a rotation about its centroid
+   (``dynamic_rot_deg``) and an offset of relative size ``dynamic_offset_rel`` of its depth, mostly along the
+   viewing ray (a wrong depth), which drifts over the chunk's target time (``dynamic_drift``). The same moving
+   point seen from two chunks thus lands in inconsistent places, and that error is coherent over the object so
+   it does not average out. Dynamic pixels also get extra depth noise (``dynamic_std``).
+5. Confidence C = 1 + exp(x): x decreases with the expected relative error of the pixel (the noise terms the
+   simulator knows) plus jitter (``conf_jitter``), so it is informative but imperfect. For a random
+   ``overconfident_fraction`` of the dynamic objects per chunk the rigid object error is *not* reflected in
+   the confidence: predictors are overconfident on moving foreground, so confidence weighting alone cannot
+   remove that error, while a rigidity test across overlap times can.
+6. Intrinsics: focal length error ``focal_error`` (relative, per chunk).
+
+Static points seen from frame tau are the same physical point at every target time, so P_tau(t) = P_tau(tau)
+up to a small temporal jitter (``temporal_jitter``); dynamic points follow the ground-truth motion.
+All randomness derives from (``seed``, chunk index): re-running a chunk reproduces it exactly.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from pydantic import Field
+
+from pipeline.params import StageParams
+from stages.predictors.base import ChunkInput, ChunkPrediction
+
+
+class OracleParams(StageParams):
+    seed: int = 0
+    """Base seed of the simulated errors (combined with the chunk index)."""
+    scale_range: tuple[float, float] = (0.5, 2.0)
+    """Range of the random per-chunk scale (log-uniform): chunks agree only up to Sim(3)."""
+    pose_rot_deg: float = Field(0.15, ge=0)
+    """Camera rotation error added per frame step inside a chunk (random walk), degrees."""
+    pose_trans_rel: float = Field(0.002, ge=0)
+    """Camera translation error per frame step, relative to the chunk's median depth."""
+    iid_std: float = Field(0.006, ge=0)
+    """Independent per-pixel depth noise, relative to depth."""
+    field_std: float = Field(0.012, ge=0)
+    """Spatially smooth depth error field, relative to depth."""
+    field_cells: int = Field(5, ge=1)
+    """Correlation length of the smooth field: about image width / field_cells."""
+    field_rho: float = Field(0.85, ge=0, le=1)
+    """Frame-to-frame AR(1) coefficient of the smooth field (temporal correlation)."""
+    scale_drift: float = Field(0.01, ge=0)
+    """Std of the per-chunk depth scale drift reached at the chunk's last frame."""
+    edge_boost: float = Field(1.0, ge=0)
+    """Extra error factor at the chunk's first and last frames (quadratic in distance from the middle)."""
+    boundary_std: float = Field(0.05, ge=0)
+    """Extra depth noise within boundary_px of occlusion boundaries, relative to depth."""
+    boundary_px: int = Field(1, ge=0)
+    """Width of the occlusion-boundary band, pixels."""
+    dynamic_std: float = Field(0.01, ge=0)
+    """Extra depth noise on moving objects, relative to depth."""
+    dynamic_offset_rel: float = Field(0.05, ge=0)
+    """Per-chunk rigid placement error of each moving object, relative to its depth (mostly along the ray)."""
+    dynamic_rot_deg: float = Field(3.0, ge=0)
+    """Per-chunk rotation error of each moving object about its centroid, degrees."""
+    dynamic_drift: float = Field(0.5, ge=0)
+    """How much the object error grows over the chunk's target time (fraction of the initial error)."""
+    overconfident_fraction: float = Field(0.5, ge=0, le=1)
+    """Share of moving objects whose placement error the confidence does not reveal."""
+    temporal_jitter: float = Field(0.002, ge=0)
+    """Relative noise of static points between target times of the same source frame."""
+    conf_gain: float = Field(1.5, gt=0)
+    """How strongly the log-confidence follows the expected error (higher = more informative)."""
+    conf_jitter: float = Field(0.5, ge=0)
+    """Noise on the log-confidence (lower = more informative)."""
+    focal_error: float = Field(0.01, ge=0)
+    """Relative focal-length error of the predicted intrinsics."""
+
+
+def _small_rotation(rng: np.random.Generator, std_rad: float) -> np.ndarray:
+    return cv2.Rodrigues(rng.normal(0.0, std_rad, 3).reshape(3, 1))[0]
+
+
+def _smooth_field(rng: np.random.Generator, h: int, w: int, cells: int) -> np.ndarray:
+    """Unit-std random field with correlation length ~ w / cells (bicubic upsampling of a coarse grid)."""
+    gw = max(2, cells + 1)
+    gh = max(2, int(round(gw * h / max(w, 1))) + 1)
+    coarse = rng.normal(0.0, 1.0, (gh, gw)).astype(np.float32)
+    f = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+    return f / max(float(f.std()), 1e-6)
+
+
+def _boundary_mask(depth: np.ndarray, px: int) -> np.ndarray:
+    """Pixels near a depth discontinuity (> 5 % relative jump to a neighbour)."""
+    logd = np.log(np.maximum(depth, 1e-6))
+    jump = np.zeros(depth.shape, bool)
+    jump[:, 1:] |= np.abs(np.diff(logd, axis=1)) > 0.05
+    jump[:, :-1] |= np.abs(np.diff(logd, axis=1)) > 0.05
+    jump[1:, :] |= np.abs(np.diff(logd, axis=0)) > 0.05
+    jump[:-1, :] |= np.abs(np.diff(logd, axis=0)) > 0.05
+    if px > 0:
+        jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0
+    return jump
+
+
+class OraclePredictor:
+    """Ground truth + structured errors; see the module docstring for the model."""
+
+    name = "oracle"
+
+    def __init__(self, params: OracleParams):
+        self.p = params
+
+    def predict(self, chunk: ChunkInput, pairs: list[tuple[int, int]]) -> ChunkPrediction:
+        from stages.geometry.rest_pose import points_at_time
+        from stages.io.ground_truth import read_gt_frames
+
+        p = self.p
+        gt = read_gt_frames(chunk.source_path, int(chunk.log_time_ns[0]), int(chunk.log_time_ns[-1]))
+        if len(gt) != len(chunk.frames):
+            from pipeline.errors import InputError
+
+            raise InputError(f"{chunk.source_path}: ground truth has {len(gt)} frames in chunk {chunk.chunk}'s "
+                             f"time range, images have {len(chunk.frames)}; the oracle needs /gt/ for every frame")
+        rng = np.random.default_rng([p.seed, chunk.chunk])
+        S = len(gt)
+        H, W = gt[0].depth_m.shape
+        pos = {int(f): j for j, f in enumerate(chunk.frames)}
+        u = np.arange(S) / max(S - 1, 1)
+        edge = 1.0 + p.edge_boost * (2.0 * np.abs(u - 0.5)) ** 2
+
+        T_chunk_world = np.linalg.inv(gt[0].T_world_cam)
+        T_chunk_cam = np.einsum("ij,sjk->sik", T_chunk_world, np.stack([g.T_world_cam for g in gt]))
+        median_depth = float(np.median(gt[0].depth_m))
+        lo, hi = np.log(p.scale_range[0]), np.log(p.scale_range[1])
+        sigma = float(np.exp(rng.uniform(lo, hi)))
+
+        # 2. pose error: rigid random walk from the identity at the chunk's first frame.
+        E = np.tile(np.eye(4), (S, 1, 1))
+        for j in range(1, S):
+            step = np.eye(4)
+            step[:3, :3] = _small_rotation(rng, np.deg2rad(p.pose_rot_deg))
+            step[:3, 3] = rng.normal(0.0, p.pose_trans_rel * median_depth, 3)
+            E[j] = step @ E[j - 1]
+
+        # 3. depth error fields per source frame (AR(1) in time).
+        fields = np.empty((S, H, W), np.float32)
+        fields[0] = _smooth_field(rng, H, W, p.field_cells)
+        for j in range(1, S):
+            fresh = _smooth_field(rng, H, W, p.field_cells)
+            fields[j] = p.field_rho * fields[j - 1] + np.sqrt(1 - p.field_rho ** 2) * fresh
+        drift = rng.normal(0.0, p.scale_drift)
+
+        # 4. per-object rigid errors for this chunk.
+        dyn_ids = sorted(set().union(*(g.dynamic_ids for g in gt)))
+        obj_err = {}
+        for o in dyn_ids:
+            ray_dir = np.array([0.0, 0.0, 1.0]) + rng.normal(0.0, 0.35, 3)
+            obj_err[o] = dict(R=_small_rotation(rng, np.deg2rad(p.dynamic_rot_deg)),
+                              offset=ray_dir * rng.normal(0.0, p.dynamic_offset_rel),
+                              overconfident=bool(rng.random() < p.overconfident_fraction))
+
+        per_source = {}
+        for i in sorted({i for i, _ in pairs}):
+            j = pos[i]
+            g = gt[j]
+            dyn = np.isin(g.object_id, dyn_ids) if dyn_ids else np.zeros((H, W), bool)
+            boundary = _boundary_mask(g.depth_m, p.boundary_px)
+            noise = (p.field_std * fields[j] + rng.normal(0.0, p.iid_std, (H, W))
+                     + boundary * rng.normal(0.0, p.boundary_std, (H, W))
+                     + dyn * rng.normal(0.0, p.dynamic_std, (H, W))) * edge[j] + drift * u[j]
+            expected = np.sqrt(p.iid_std ** 2 + p.field_std ** 2 + boundary * p.boundary_std ** 2
+                               + dyn * p.dynamic_std ** 2) * edge[j]
+            for o in dyn_ids:
+                if not obj_err[o]["overconfident"]:
+                    expected = np.where(g.object_id == o, np.hypot(expected, p.dynamic_offset_rel), expected)
+            per_source[i] = (noise.astype(np.float32), expected.astype(np.float32), dyn, g)
+
+        points, confidence = {}, {}
+        ref = max(p.iid_std, 1e-4)
+        for i, t in pairs:
+            noise, expected, dyn, g = per_source[i]
+            j, jt = pos[i], pos[t]
+            X_world = points_at_time(g.rest_xyz, g.object_id, gt[jt].world_from_rest)
+            X = X_world.reshape(-1, 3) @ T_chunk_world[:3, :3].T + T_chunk_world[:3, 3]
+            X = X.reshape(H, W, 3)
+            for o in dyn_ids:
+                m = g.object_id == o
+                if not m.any():
+                    continue
+                err = obj_err[o]
+                c = X[m].mean(axis=0)
+                d = float(np.linalg.norm(c))
+                X[m] = (X[m] - c) @ err["R"].T + c + err["offset"] * d * (1.0 + p.dynamic_drift * u[jt])
+            cam_center = T_chunk_cam[j, :3, 3]
+            rel = noise if i == t else noise + rng.normal(0.0, p.temporal_jitter, noise.shape).astype(np.float32)
+            X = cam_center + (X - cam_center) * (1.0 + rel)[..., None]
+            X = X @ E[j, :3, :3].T + E[j, :3, 3]
+            points[(i, t)] = (sigma * X).astype(np.float32)
+            x = -p.conf_gain * np.log(expected / ref) + rng.normal(0.0, p.conf_jitter, expected.shape)
+            confidence[(i, t)] = (1.0 + np.exp(np.clip(x, -20, 20))).astype(np.float32)
+
+        T_pred = np.einsum("sij,sjk->sik", E, T_chunk_cam)
+        T_pred[:, :3, 3] *= sigma
+        K = np.stack([g.K for g in gt]).astype(np.float64)
+        f_err = 1.0 + rng.normal(0.0, p.focal_error)
+        K[:, 0, 0] *= f_err
+        K[:, 1, 1] *= f_err
+        return ChunkPrediction(T_chunk_cam=T_pred, K=K, points=points, confidence=confidence)
