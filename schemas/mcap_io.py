@@ -33,7 +33,6 @@ class _JsonAndTensorDecoderFactory(DecoderFactory):
         return None
 
 
-DECODER_FACTORIES = [ProtobufDecoderFactory(), Ros2DecoderFactory(), _JsonAndTensorDecoderFactory()]
 _JSON_SCHEMA = json.dumps({"type": "object"}).encode()
 
 
@@ -102,8 +101,13 @@ class McapArtifactWriter:
 
 
 def open_reader(fh):
-    """An MCAP reader that decodes protobuf, ROS 2 CDR, JSON and ``longdpm.tensor`` messages."""
-    return make_reader(fh, decoder_factories=DECODER_FACTORIES)
+    """An MCAP reader that decodes protobuf, ROS 2 CDR, JSON and ``longdpm.tensor`` messages.
+
+    Fresh factories per reader: the protobuf and ROS 2 factories cache message classes by schema id, and ids
+    are per file.
+    """
+    return make_reader(fh, decoder_factories=[ProtobufDecoderFactory(), Ros2DecoderFactory(),
+                                              _JsonAndTensorDecoderFactory()])
 
 
 def iter_decoded(path: str | Path, topics_: list[str], start_ns: int | None = None,
@@ -111,9 +115,8 @@ def iter_decoded(path: str | Path, topics_: list[str], start_ns: int | None = No
     """Yield ``(topic, log_time_ns, decoded)`` in log-time order for ``start_ns <= t <= end_ns`` (index-backed)."""
     with open(path, "rb") as fh:
         reader = open_reader(fh)
-        end = None if end_ns is None else end_ns + 1  # mcap's end_time is exclusive
         for _schema, channel, message, decoded in reader.iter_decoded_messages(
-                topics=topics_, start_time=start_ns, end_time=end, log_time_order=True):
+                topics=topics_, starting_at=start_ns, ending_at=end_ns, log_time_order=True):
             yield channel.topic, message.log_time, decoded
 
 

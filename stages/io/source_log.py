@@ -1,0 +1,526 @@
+"""The input video log: an MCAP with a colour image topic and, optionally, depth and calibration topics.
+
+Supported channels (schema name, message encoding):
+
+- colour: ``foxglove.CompressedImage`` (jpeg, png, anything OpenCV decodes) and ``foxglove.RawImage``
+  (rgb8, bgr8, rgba8, bgra8, mono8) in ``protobuf`` or ``json`` (``data`` base64); ROS 2 ``sensor_msgs/msg/Image``
+  (same encodings) and ``sensor_msgs/msg/CompressedImage`` (format "jpeg", "rgb8; jpeg compressed bgr8", ...)
+  in ``cdr``;
+- depth: raw images with ``32FC1`` (metres) or ``16UC1`` (millimetres), and ROS ``compressedDepth`` images;
+- calibration: ``foxglove.CameraCalibration`` (``K``) and ``sensor_msgs/msg/CameraInfo`` (``k``). A K with a zero
+  focal length (ROS's "uncalibrated") is ignored.
+
+Topics are auto-detected from schema names (raw images: from the encoding of their first message), ignoring
+``/gt/`` and ``/longdpm/``. Frames are read by time through the MCAP chunk index; frame times come from the
+per-chunk message indexes (no chunk is decompressed) when the file has them. Every problem with the input is
+an :class:`~pipeline.errors.InputError` whose message names the problem and the fix.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import cv2
+import numpy as np
+from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.summary import Summary
+from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
+from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
+from pipeline.errors import InputError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+IGNORED_PREFIXES = ("/gt/", "/longdpm/")
+COMPRESSED_SCHEMAS = ("foxglove.CompressedImage", "sensor_msgs/msg/CompressedImage")
+RAW_SCHEMAS = ("foxglove.RawImage", "sensor_msgs/msg/Image")
+CALIBRATION_SCHEMAS = ("foxglove.CameraCalibration", "sensor_msgs/msg/CameraInfo")
+COLOUR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
+DEPTH_ENCODINGS = ("32FC1", "16UC1")
+_RAW_LAYOUT = {"rgb8": ("u1", 3), "bgr8": ("u1", 3), "rgba8": ("u1", 4), "bgra8": ("u1", 4), "mono8": ("u1", 1),
+               "32FC1": ("f4", 1), "16UC1": ("u2", 1)}
+_MESSAGE_INDEX_OPCODE = 0x07
+_ROLE_FLAG = {"image": "--image-topic", "depth": "--depth-topic", "calibration": "--calibration-topic"}
+
+
+@dataclass(frozen=True)
+class TopicSelection:
+    """The topics a :class:`SourceLog` reads; ``None`` for an absent optional stream."""
+
+    image_topic: str
+    depth_topic: str | None
+    calibration_topic: str | None
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One colour frame with its associated depth and intrinsics.
+
+    ``rgb`` (H, W, 3) uint8 RGB; ``depth_m`` (H, W) float32 metres with 0 = invalid, or None; ``K`` (3, 3)
+    float64 (read-only, shared between frames), or None without a calibration topic.
+    """
+
+    log_time_ns: int
+    rgb: np.ndarray
+    depth_m: np.ndarray | None
+    K: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class _ChannelInfo:
+    id: int
+    topic: str
+    schema_name: str
+    message_encoding: str
+    kind: str | None     # "colour", "depth", "calibration", "empty" (no messages) or None (not usable)
+    detail: str          # raw image encoding / compressed format / why unusable, for messages
+
+
+class _Undecodable(Exception):
+    """A payload that is not a valid image / calibration (turned into an InputError with context)."""
+
+
+class SourceLog:
+    """Reader of one input video log. Cheap to construct (reads the summary and one message per raw-image
+    channel); picklable (no open file handle is kept: each call opens the file)."""
+
+    def __init__(self, path: str | Path, image_topic: str | None = None, depth_topic: str | None = None,
+                 calibration_topic: str | None = None):
+        self.path = Path(path)
+        self._check_file()
+        self._summary = self._read_summary()
+        self._decoders: dict[int, Callable[[bytes], Any]] = {}
+        counts = self._summary.statistics.channel_message_counts if self._summary.statistics else None
+        self._counts: dict[int, int] | None = dict(counts) if counts is not None else None
+        self._channels = {c.topic: self._classify(c) for c in self._summary.channels.values()}
+        self.selection = TopicSelection(
+            image_topic=self._resolve("image", "colour", image_topic, required=True),
+            depth_topic=self._resolve("depth", "depth", depth_topic, required=False),
+            calibration_topic=self._resolve("calibration", "calibration", calibration_topic, required=False))
+        image = self._channels[self.selection.image_topic]
+        if self._count(image.id) == 0:
+            raise InputError(f"{self.path} has no messages on image topic {image.topic!r}; "
+                             f"pass --image-topic with a topic that has frames ({self._listing()})")
+        self._times: np.ndarray | None = None
+        self._calibration: tuple[np.ndarray, list[tuple[np.ndarray, tuple[int, int]]]] | None = None
+        self._size: tuple[int, int] | None = None
+
+    # ------------------------------------------------------------------ public API
+
+    def frame_times(self) -> np.ndarray:
+        """(N,) int64 sorted log times of the image topic (read-only, cached). Uses the chunks' message indexes
+        when present (no decompression), else one undecoded pass over the image channel."""
+        if self._times is None:
+            image = self._channels[self.selection.image_topic]
+            times = self._indexed_times(image.id)
+            if times is None:
+                times = np.array([m.log_time for _, _, m in self._iter([image.topic])], dtype=np.int64)
+            self._times = np.sort(times)
+            self._times.setflags(write=False)  # the cached array is shared
+            if len(self._times) == 0:
+                raise InputError(f"{self.path} has no messages on image topic {image.topic!r}; "
+                                 f"pass --image-topic with a topic that has frames ({self._listing()})")
+        return self._times
+
+    def read_frames(self, start_ns: int, end_ns: int) -> list[Frame]:
+        """Frames with ``start_ns <= log_time_ns <= end_ns`` in time order, read through the index. Depth is
+        the nearest depth message within half the median frame period; K the nearest calibration."""
+        if end_ns < start_ns:
+            return []
+        sel = self.selection
+        tol = self._depth_tolerance_ns()
+        topics = [sel.image_topic] + ([sel.depth_topic] if sel.depth_topic else [])
+        if sel.depth_topic is None:
+            lo, hi = start_ns, end_ns
+        elif tol is None:
+            lo, hi = None, None  # single-frame log: the nearest depth at any distance
+        else:
+            lo, hi = start_ns - tol, end_ns + tol  # every depth within tol of a frame in range
+        images, depths = [], []
+        for _, channel, message in self._iter(topics, lo, hi):
+            if channel.topic == sel.image_topic:
+                if start_ns <= message.log_time <= end_ns:
+                    images.append(message)
+            else:
+                depths.append(message)
+        depth_times = np.array([m.log_time for m in depths], dtype=np.int64)
+        frames = []
+        for message in images:
+            t = message.log_time
+            rgb = self._decode(sel.image_topic, message)
+            depth = None
+            j = _nearest(depth_times, t)
+            if j is not None and (tol is None or abs(int(depth_times[j]) - t) <= tol):
+                depth = self._decode(sel.depth_topic, depths[j])
+                if depth.shape != rgb.shape[:2]:
+                    raise InputError(
+                        f"{self.path}: depth topic {sel.depth_topic!r} is {depth.shape[1]}x{depth.shape[0]} but "
+                        f"image topic {sel.image_topic!r} is {rgb.shape[1]}x{rgb.shape[0]}; pass --depth-topic "
+                        f"with depth aligned to the colour camera (e.g. an aligned_depth_to_color topic)")
+            frames.append(Frame(log_time_ns=int(t), rgb=rgb, depth_m=depth, K=self._K_at(t, rgb.shape)))
+        return frames
+
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) of the first frame."""
+        if self._size is None:
+            t0 = int(self.frame_times()[0])
+            for _, channel, message in self._iter([self.selection.image_topic], t0, t0):
+                h, w = self._decode(channel.topic, message).shape[:2]
+                self._size = (int(w), int(h))
+                break
+        return self._size
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_decoders"] = {}  # generated protobuf / CDR classes do not pickle; rebuilt on demand
+        return state
+
+    # ------------------------------------------------------------------ file and index
+
+    def _check_file(self) -> None:
+        p = self.path
+        if not p.exists():
+            raise InputError(f"input log {p} does not exist; check the path")
+        if not p.is_file():
+            raise InputError(f"input log {p} is not a file; pass the path of an .mcap file")
+        size = p.stat().st_size
+        with open(p, "rb") as fh:
+            head = fh.read(len(MCAP_MAGIC))
+            fh.seek(max(size - len(MCAP_MAGIC), 0))
+            tail = fh.read(len(MCAP_MAGIC))
+        if size == 0:
+            raise InputError(f"input log {p} is empty (0 bytes); the recording or copy failed, record or copy it "
+                             f"again")
+        if head != MCAP_MAGIC:
+            raise InputError(f"{p} is not an MCAP file (it does not start with the MCAP magic bytes); pass an "
+                             f".mcap recording (convert ROS 1 / ROS 2 bags with `mcap convert <bag> out.mcap`)")
+        if tail != MCAP_MAGIC or size < 2 * len(MCAP_MAGIC):
+            raise InputError(f"{p} is truncated (no MCAP footer at its end: the recording was interrupted or the "
+                             f"copy is incomplete); rebuild it with `mcap recover {p} -o {self._recovered()}`")
+
+    def _recovered(self) -> Path:
+        return self.path.with_name(f"{self.path.stem}-recovered.mcap")
+
+    def _read_summary(self) -> Summary:
+        p = self.path
+        try:
+            with open(p, "rb") as fh:
+                summary = make_reader(fh).get_summary()
+        except Exception as exc:  # anything mcap / decompression raises on a damaged footer or summary
+            raise self._corrupt(exc) from exc
+        if summary is None:
+            raise InputError(f"{p} has no summary section (no index), so frames cannot be read by time; "
+                             f"rewrite it with `mcap recover {p} -o {self._recovered()}`")
+        has_messages = summary.statistics is None or summary.statistics.message_count > 0
+        if has_messages and not summary.chunk_indexes:
+            raise InputError(f"{p} has no chunk index (unchunked or unindexed MCAP), so frames cannot be read by "
+                             f"time; rewrite it with `mcap recover {p} -o {self._recovered()}`")
+        return summary
+
+    def _corrupt(self, exc: BaseException) -> InputError:
+        p = self.path
+        return InputError(f"{p} is corrupt or truncated ({type(exc).__name__}: {exc}); try "
+                          f"`mcap recover {p} -o {self._recovered()}`")
+
+    def _iter(self, topics: list[str], start_ns: int | None = None,
+              end_ns: int | None = None) -> Iterator[tuple[Any, Channel, Message]]:
+        """Undecoded ``(schema, channel, message)`` of ``topics`` with ``start_ns <= t <= end_ns``, in log-time
+        order, through the chunk index. mcap's own errors become one InputError."""
+        with open(self.path, "rb") as fh:
+            reader = make_reader(fh, validate_crcs=True)
+            if hasattr(reader, "_summary"):
+                reader._summary = self._summary  # reuse the parsed index instead of re-reading it per call
+            it = reader.iter_messages(topics=topics, starting_at=None if start_ns is None else max(start_ns, 0),
+                                      ending_at=end_ns, log_time_order=True)
+            while True:
+                try:
+                    item = next(it)
+                except StopIteration:
+                    return
+                except Exception as exc:  # corrupt chunk: CRC, decompression, bad record
+                    raise self._corrupt(exc) from exc
+                yield item
+
+    def _indexed_times(self, channel_id: int) -> np.ndarray | None:
+        """Log times of a channel from the per-chunk MessageIndex records, or None if the file lacks them."""
+        offsets = [ci.message_index_offsets.get(channel_id) for ci in self._summary.chunk_indexes]
+        if not offsets or any(not ci.message_index_offsets for ci in self._summary.chunk_indexes):
+            return None
+        parts = []
+        try:
+            with open(self.path, "rb") as fh:
+                for off in offsets:
+                    if off is None:
+                        continue
+                    fh.seek(off)
+                    opcode, _length, cid, nbytes = struct.unpack("<BQHI", fh.read(15))
+                    if opcode != _MESSAGE_INDEX_OPCODE or cid != channel_id:
+                        return None
+                    parts.append(np.frombuffer(fh.read(nbytes), dtype="<u8").reshape(-1, 2)[:, 0])
+        except (struct.error, ValueError, OSError):
+            return None
+        times = np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, np.int64)
+        if self._counts is not None and len(times) != self._counts.get(channel_id, 0):
+            return None
+        return times
+
+    def _count(self, channel_id: int) -> int:
+        """Messages on a channel: from the statistics record, else whether a first message exists (0 or 1)."""
+        if self._counts is not None:
+            return self._counts.get(channel_id, 0)
+        return int(self._first(self._summary.channels[channel_id].topic) is not None)
+
+    def _first(self, topic: str) -> Message | None:
+        for _, _, message in self._iter([topic]):
+            return message
+        return None
+
+    # ------------------------------------------------------------------ topics
+
+    def _classify(self, channel: Channel, peek: bool | None = None) -> _ChannelInfo:
+        """Kind of a channel from its schema name; raw images (and ROS compressed images, which may be
+        compressedDepth) are peeked at their first message unless ``peek`` is False (default: not under
+        ``/gt/`` or ``/longdpm/``)."""
+        schema = self._summary.schemas.get(channel.schema_id)
+        name = schema.name if schema is not None else ""
+        enc = channel.message_encoding
+        base = dict(id=channel.id, topic=channel.topic, schema_name=name or "(no schema)", message_encoding=enc)
+        readable = (name.startswith("foxglove.") and enc in ("protobuf", "json")) or \
+                   (name.startswith("sensor_msgs/msg/") and enc == "cdr")
+        if name not in CALIBRATION_SCHEMAS + COMPRESSED_SCHEMAS + RAW_SCHEMAS:
+            return _ChannelInfo(**base, kind=None, detail="")
+        if not readable:
+            return _ChannelInfo(**base, kind=None, detail=f"unsupported message encoding {enc!r}")
+        if self._counts is not None and not self._counts.get(channel.id):
+            return _ChannelInfo(**base, kind="empty", detail="")
+        if name in CALIBRATION_SCHEMAS:
+            return _ChannelInfo(**base, kind="calibration", detail="")
+        if name == "foxglove.CompressedImage":
+            return _ChannelInfo(**base, kind="colour", detail="")
+        if peek is False or (peek is None and channel.topic.startswith(IGNORED_PREFIXES)):
+            return _ChannelInfo(**base, kind=None, detail="")
+        first = self._first(channel.topic)
+        if first is None:
+            return _ChannelInfo(**base, kind="empty", detail="")
+        try:
+            msg = self._decoder(channel.id)(first.data)
+            detail = str(_get(msg, "format" if name in COMPRESSED_SCHEMAS else "encoding"))
+        except Exception as exc:
+            if peek:  # a topic the user named: say why it cannot be used
+                raise self._undecodable(channel.topic, base["schema_name"], first.log_time, exc) from exc
+            return _ChannelInfo(**base, kind=None, detail="first message undecodable")
+        if name in COMPRESSED_SCHEMAS:
+            return _ChannelInfo(**base, kind="depth" if "compresseddepth" in detail.lower() else "colour",
+                                detail=detail)
+        kind = "colour" if detail in COLOUR_ENCODINGS else "depth" if detail in DEPTH_ENCODINGS else None
+        return _ChannelInfo(**base, kind=kind, detail=detail)
+
+    def _resolve(self, role: str, kind: str, requested: str | None, required: bool) -> str | None:
+        flag = _ROLE_FLAG[role]
+        candidates = sorted(c.topic for c in self._channels.values()
+                            if c.kind == kind and not c.topic.startswith(IGNORED_PREFIXES))
+        if requested is not None:
+            channel = next((c for c in self._summary.channels.values() if c.topic == requested), None)
+            if channel is None:
+                raise InputError(f"{role} topic {requested!r} ({flag}) is not in {self.path}; "
+                                 f"its topics are: {self._listing()}")
+            info = self._channels[requested] = self._classify(channel, peek=True)
+            if info.kind not in (kind, "empty"):
+                what = f"{info.schema_name} ({info.message_encoding}{', ' + info.detail if info.detail else ''})"
+                raise InputError(f"{role} topic {requested!r} ({flag}) carries {what}, which is not a supported "
+                                 f"{role} stream; {role} candidates in the log: {', '.join(candidates) or 'none'}")
+            return requested
+        if len(candidates) == 1:
+            return candidates[0]
+        if len(candidates) > 1:
+            raise InputError(f"{self.path} has several {role} topics: {', '.join(candidates)}; "
+                             f"pass {flag} to choose one")
+        if not required:
+            return None
+        empty = sorted(c.topic for c in self._channels.values() if c.kind == "empty"
+                       and c.schema_name not in CALIBRATION_SCHEMAS and not c.topic.startswith(IGNORED_PREFIXES))
+        if empty:
+            raise InputError(f"{self.path} has no messages on image topic {', '.join(empty)}; "
+                             f"pass --image-topic with a topic that has frames ({self._listing()})")
+        raise InputError(f"{self.path} has no image topic (foxglove.CompressedImage/RawImage or "
+                         f"sensor_msgs/msg/Image/CompressedImage with a colour encoding); its topics are: "
+                         f"{self._listing()}; record one or pass --image-topic")
+
+    def _listing(self) -> str:
+        items = [f"{c.topic} ({c.schema_name}{', ' + c.detail if c.detail else ''})"
+                 for c in sorted(self._channels.values(), key=lambda c: c.topic)]
+        return ", ".join(items) or "none"
+
+    # ------------------------------------------------------------------ decoding
+
+    def _decoder(self, channel_id: int) -> Callable[[bytes], Any]:
+        if channel_id not in self._decoders:
+            channel = self._summary.channels[channel_id]
+            schema = self._summary.schemas.get(channel.schema_id)
+            if channel.message_encoding == "json":
+                fn = json.loads
+            else:  # fresh factories: their class caches are keyed by schema id, which is per file
+                fn = (ProtobufDecoderFactory().decoder_for(channel.message_encoding, schema)
+                      or Ros2DecoderFactory().decoder_for(channel.message_encoding, schema))
+            if fn is None:
+                raise InputError(f"{self.path}: topic {channel.topic!r} uses message encoding "
+                                 f"{channel.message_encoding!r}, which longdpm cannot decode")
+            self._decoders[channel_id] = fn
+        return self._decoders[channel_id]
+
+    def _undecodable(self, topic: str, schema: str, log_time: int, exc: BaseException) -> InputError:
+        return InputError(f"{self.path}: cannot decode the {schema} on {topic!r} at log time {log_time} ns "
+                          f"({exc}); the payload is corrupt or in an unsupported format (colour: jpeg/png or raw "
+                          f"{'/'.join(COLOUR_ENCODINGS)}; depth: {'/'.join(DEPTH_ENCODINGS)} or compressedDepth)")
+
+    def _decode(self, topic: str, message: Message) -> np.ndarray:
+        """Colour (H, W, 3) uint8 RGB or depth (H, W) float32 metres, per the channel's kind."""
+        info = self._channels[topic]
+        try:
+            msg = self._decoder(info.id)(message.data)
+            if info.kind == "depth":
+                return _depth_array(msg, info.schema_name)
+            return _colour_array(msg, info.schema_name)
+        except InputError:
+            raise
+        except Exception as exc:
+            raise self._undecodable(topic, info.schema_name, message.log_time, exc) from exc
+
+    def _K_at(self, t: int, shape: tuple[int, ...]) -> np.ndarray | None:
+        topic = self.selection.calibration_topic
+        if topic is None:
+            return None
+        if self._calibration is None:
+            times, Ks = [], []
+            for _, _, message in self._iter([topic]):
+                try:
+                    msg = self._decoder(self._channels[topic].id)(message.data)
+                    K = np.asarray(_get(msg, "K", "k"), dtype=np.float64).reshape(3, 3)
+                    size = (int(_get(msg, "width") or 0), int(_get(msg, "height") or 0))
+                except Exception as exc:
+                    raise self._undecodable(topic, self._channels[topic].schema_name, message.log_time, exc) from exc
+                if K[0, 0] <= 0 or K[1, 1] <= 0:
+                    continue  # ROS: an all-zero K means "uncalibrated"
+                K.setflags(write=False)
+                times.append(message.log_time)
+                Ks.append((K, size))
+            self._calibration = (np.array(times, dtype=np.int64), Ks)
+        times, Ks = self._calibration
+        j = _nearest(times, t)
+        if j is None:
+            return None
+        K, (w, h) = Ks[j]
+        if w and h and (w, h) != (shape[1], shape[0]):
+            raise InputError(f"{self.path}: calibration topic {topic!r} is for {w}x{h} images but image topic "
+                             f"{self.selection.image_topic!r} is {shape[1]}x{shape[0]}; pass --calibration-topic "
+                             f"with the colour camera's calibration")
+        return K
+
+    def _depth_tolerance_ns(self) -> int | None:
+        """Half the median frame period; None (any distance) for a single-frame log."""
+        times = self.frame_times()
+        return None if len(times) < 2 else int(np.median(np.diff(times)) // 2)
+
+
+# ---------------------------------------------------------------------- payload helpers
+
+
+def _get(msg: Any, *names: str) -> Any:
+    """A field of a decoded message: protobuf / CDR object attribute or JSON dict key (first name present)."""
+    for n in names:
+        if isinstance(msg, dict):
+            if n in msg:
+                return msg[n]
+        elif hasattr(msg, n):
+            return getattr(msg, n)
+    raise _Undecodable(f"no field {'/'.join(names)}")
+
+
+def _has(msg: Any, name: str) -> bool:
+    return name in msg if isinstance(msg, dict) else hasattr(msg, name)
+
+
+def _data(msg: Any) -> bytes:
+    data = _get(msg, "data")
+    if isinstance(data, str):  # JSON encoding: base64
+        return base64.b64decode(data)
+    return bytes(data)
+
+
+def _raw_array(msg: Any) -> tuple[np.ndarray, str]:
+    """(H, W, C) array of a RawImage / sensor_msgs Image honouring ``step`` and ``is_bigendian``."""
+    encoding = str(_get(msg, "encoding"))
+    if encoding not in _RAW_LAYOUT:
+        raise _Undecodable(f"unsupported raw encoding {encoding!r}")
+    code, c = _RAW_LAYOUT[encoding]
+    w, h = int(_get(msg, "width")), int(_get(msg, "height"))
+    big = bool(_get(msg, "is_bigendian")) if _has(msg, "is_bigendian") else False
+    dtype = np.dtype(code).newbyteorder(">" if big else "<")
+    data = _data(msg)
+    step = int(_get(msg, "step") or 0) or w * c * dtype.itemsize
+    if w <= 0 or h <= 0 or step < w * c * dtype.itemsize or len(data) < step * (h - 1) + w * c * dtype.itemsize:
+        raise _Undecodable(f"{len(data)} bytes do not hold a {w}x{h} {encoding} image with step {step}")
+    arr = np.ndarray((h, w, c), dtype=dtype, buffer=data, strides=(step, c * dtype.itemsize, dtype.itemsize))
+    return arr.astype(dtype.newbyteorder("="), copy=True), encoding
+
+
+def _colour_array(msg: Any, schema_name: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a compressed or raw colour image."""
+    if schema_name in COMPRESSED_SCHEMAS:
+        img = cv2.imdecode(np.frombuffer(_data(msg), np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            raise _Undecodable(f"OpenCV cannot decode the {_get(msg, 'format')!r} payload")
+        return np.ascontiguousarray(img[:, :, ::-1])
+    arr, encoding = _raw_array(msg)
+    if encoding == "mono8":
+        return np.repeat(arr, 3, axis=2)
+    rgb = arr[:, :, 2::-1] if encoding.startswith("bgr") else arr[:, :, :3]
+    return np.ascontiguousarray(rgb)
+
+
+def _depth_array(msg: Any, schema_name: str) -> np.ndarray:
+    """(H, W) float32 metres, 0 where invalid (NaN, inf, negative)."""
+    if schema_name in COMPRESSED_SCHEMAS:  # ROS compressed_depth_image_transport: 12-byte header + PNG
+        fmt = str(_get(msg, "format"))
+        data = _data(msg)
+        if "png" not in fmt.lower() or len(data) <= 12:
+            raise _Undecodable(f"unsupported compressedDepth format {fmt!r} (only png)")
+        _, qa, qb = struct.unpack("<iff", data[:12])
+        raw = cv2.imdecode(np.frombuffer(data, np.uint8, offset=12), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.ndim != 2:
+            raise _Undecodable("the compressedDepth PNG does not decode to one channel")
+        if fmt.split(";")[0].strip() == "32FC1":  # quantised inverse depth
+            with np.errstate(divide="ignore"):
+                depth = np.where(raw > 0, qa / (raw.astype(np.float32) - qb), 0.0)
+        else:
+            depth = raw.astype(np.float32) / 1000.0
+    else:
+        arr, encoding = _raw_array(msg)
+        if encoding not in DEPTH_ENCODINGS:
+            raise _Undecodable(f"{encoding!r} is not a depth encoding")
+        depth = arr[:, :, 0].astype(np.float32)
+        if encoding == "16UC1":
+            depth /= 1000.0
+    depth = np.asarray(depth, dtype=np.float32)
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
+
+
+def _nearest(times: np.ndarray, t: int) -> int | None:
+    """Index of the sorted ``times`` entry nearest ``t`` (earlier wins ties), None if empty."""
+    if len(times) == 0:
+        return None
+    i = int(np.searchsorted(times, t))
+    if i == 0:
+        return 0
+    if i == len(times):
+        return i - 1
+    return i if times[i] - t < t - times[i - 1] else i - 1
+
+
+__all__ = ["Frame", "SourceLog", "TopicSelection"]

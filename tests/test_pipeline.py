@@ -1,0 +1,151 @@
+"""End to end on tiny scenes through the real CLI: caching, invalidation, exports, eval, errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from stages.predictors.oracle import OraclePredictor
+
+
+class CallCounter:
+    """Counts real predictor calls (the expensive step) without replacing them."""
+
+    def __init__(self, monkeypatch):
+        self.calls = 0
+        original = OraclePredictor.predict
+
+        def counted(predictor, chunk, pairs):
+            self.calls += 1
+            return original(predictor, chunk, pairs)
+
+        monkeypatch.setattr(OraclePredictor, "predict", counted)
+
+
+def run_cli(*args) -> int:
+    return main([str(a) for a in args])
+
+
+def summary_of(path):
+    return json.loads(path.read_text())["stages"]
+
+
+@pytest.fixture(scope="module")
+def kubric_run(tiny_logs, tmp_path_factory):
+    log = tiny_logs("kubric")
+    run_dir = tmp_path_factory.mktemp("run") / "kubric"
+    summary = run_dir.parent / "summary.json"
+    assert run_cli("run", log, "--out", run_dir, "--summary-json", summary) == 0
+    return log, run_dir, summary
+
+
+def test_first_run_executes_every_unit(kubric_run):
+    _, run_dir, summary = kubric_run
+    s = summary_of(summary)
+    assert [k for k in s] == ["chunk", "predict", "register", "associate", "fuse"]
+    assert s["chunk"]["executed"] == 1 and s["predict"]["executed"] == 3
+    assert s["register"]["executed"] == 2 and s["associate"]["executed"] == 2 and s["fuse"]["executed"] == 1
+    assert all(v["cached"] == 0 for v in s.values())
+    assert json.loads(summary.read_text())["peak_rss_mb"] > 0
+    for v in s.values():
+        for out in v["outputs"]:
+            assert (run_dir / out).exists() or __import__("pathlib").Path(out).exists()
+
+
+def test_identical_rerun_executes_nothing(kubric_run, monkeypatch, tmp_path):
+    log, run_dir, _ = kubric_run
+    counter = CallCounter(monkeypatch)
+    summary = tmp_path / "s.json"
+    assert run_cli("run", log, "--out", run_dir, "--summary-json", summary) == 0
+    s = summary_of(summary)
+    assert counter.calls == 0
+    assert all(v["executed"] == 0 for v in s.values()), s
+
+
+def test_fuse_param_reexecutes_only_fuse(kubric_run, monkeypatch, tmp_path, capsys):
+    log, run_dir, _ = kubric_run
+    work = tmp_path / "run"
+    shutil.copytree(run_dir, work)
+    counter = CallCounter(monkeypatch)
+    summary = tmp_path / "s.json"
+    assert run_cli("run", log, "--out", work, "--set", "fuse.preview_points=500", "--summary-json", summary) == 0
+    s = summary_of(summary)
+    assert counter.calls == 0
+    assert {k: v["executed"] for k, v in s.items()} == {"chunk": 0, "predict": 0, "register": 0, "associate": 0,
+                                                        "fuse": 1}
+    assert "fuse.preview_points 3000 -> 500" in capsys.readouterr().out
+
+
+def test_register_param_reexecutes_register_and_dependents(kubric_run, tmp_path, capsys):
+    log, run_dir, _ = kubric_run
+    work = tmp_path / "run"
+    shutil.copytree(run_dir, work)
+    summary = tmp_path / "s.json"
+    assert run_cli("run", log, "--out", work, "--set", "register.inlier_threshold_rel=0.1",
+                   "--summary-json", summary) == 0
+    s = summary_of(summary)
+    assert {k: v["executed"] for k, v in s.items()} == {"chunk": 0, "predict": 0, "register": 2, "associate": 2,
+                                                        "fuse": 1}
+    out = capsys.readouterr().out
+    assert "register: stale (param register.inlier_threshold_rel 0.05 -> 0.1)" in out
+    assert "associate: stale (upstream register changed)" in out
+    assert run_cli("status", work) == 0
+    assert "register: fresh" in capsys.readouterr().out
+
+
+def test_export_tum_one_pose_per_frame_and_eval(kubric_run, tmp_path, capsys):
+    from stages.io.tum import read_tum
+
+    _, run_dir, _ = kubric_run
+    tum = tmp_path / "est.txt"
+    assert run_cli("export", run_dir, "--tum", tum) == 0
+    t, T = read_tum(tum)
+    assert len(t) == 40 and np.all(np.diff(t) > 0)
+    capsys.readouterr()
+    assert run_cli("eval", run_dir, "--json") == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert {"ate", "rpe_trans", "rpe_rot_deg", "boundary_jump"} <= set(metrics)
+    assert all(np.isfinite(metrics[k]) for k in ("ate", "rpe_trans", "rpe_rot_deg"))
+    assert (run_dir / "eval" / "trajectory.png").stat().st_size > 1000
+
+
+def test_world_mcap_opens_and_carries_provenance(kubric_run):
+    from schemas import topics
+    from schemas.mcap_io import iter_decoded, read_provenance
+
+    _, run_dir, _ = kubric_run
+    world = run_dir / "fuse" / "video" / "world.mcap"
+    prov = read_provenance(world)
+    assert prov["stage"] == "fuse" and len(prov["fingerprint"]) == 64
+    seen = {topic for topic, _, _ in iter_decoded(world, [topics.WORLD_CLOUD, topics.WORLD_CAMERA,
+                                                           topics.WORLD_POINTS, topics.WORLD_CALIBRATION])}
+    assert seen == {topics.WORLD_CLOUD, topics.WORLD_CAMERA, topics.WORLD_POINTS, topics.WORLD_CALIBRATION}
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["run", "/nonexistent.mcap", "--out", "{tmp}/r"], "does not exist"),
+    (["run", "{tmp}/notmcap.mcap", "--out", "{tmp}/r"], "not an MCAP"),
+    (["run", "{log}", "--out", "{tmp}/r", "--set", "chunk.length=4", "--set", "chunk.overlap=4"], "overlap"),
+    (["run", "{log}", "--out", "{tmp}/r", "--set", "register.nope=1"], "unknown param register.nope"),
+    (["run", "{log}", "--out", "{tmp}/r", "--image-topic", "/nope"], "/nope"),
+    (["status", "{tmp}/never"], "not a longdpm run directory"),
+])
+def test_user_errors_are_one_line_exit_1(args, needle, tiny_logs, tmp_path, capsys):
+    (tmp_path / "notmcap.mcap").write_text("hello")
+    log = tiny_logs("kubric")
+    argv = [a.format(tmp=tmp_path, log=log) for a in args]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and needle in err and "\n" not in err
+    assert not (tmp_path / "r" / "fuse").exists()
+
+
+def test_config_show_lists_every_param(capsys):
+    assert main(["config", "show", "--json"]) == 0
+    cfg = json.loads(capsys.readouterr().out)
+    assert cfg["chunk"]["length"]["value"] == 16 and cfg["chunk"]["overlap"]["value"] == 4
+    assert all(d["description"] for section in cfg.values() for d in section.values())
