@@ -178,7 +178,7 @@ def cmd_synth(args) -> int:
     info = synthesize(args.out, args.scene, args.frames, args.seed, args.width, args.height,
                       image_format=args.image_format, sensor_depth=not args.no_depth)
     print(f"wrote {args.out}: {args.frames} frames of {args.scene} at {args.width}x{args.height} "
-          f"in {info.get('seconds', 0):.1f} s ({info.get('fps', 0):.0f} frames/s)")
+          f"in {info['wall_seconds']:.1f} s ({info['synth_frames_per_second']:.0f} frames/s)")
     return 0
 
 

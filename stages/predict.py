@@ -40,7 +40,7 @@ def chunk_ranges(ctx: StageContext) -> tuple[np.ndarray, np.ndarray, list[tuple[
     """frame log times (N,), and the inclusive frame range of every chunk."""
     frames = read_table(ctx.input("chunk", "video", "frames.parquet"), "frames")
     chunks = read_table(ctx.input("chunk", "video", "chunks.parquet"), "chunks")
-    ranges = list(zip(column(chunks, "start_frame").astype(int), column(chunks, "end_frame").astype(int)))
+    ranges = [(int(s), int(e)) for s, e in zip(column(chunks, "start_frame"), column(chunks, "end_frame"))]
     return column(frames, "log_time_ns").astype(np.int64), column(frames, "frame").astype(int), ranges
 
 

@@ -1,0 +1,519 @@
+"""Pairwise chunk registration from the shared overlap frames (LongDPM "Static-Aware Overlap Abstraction").
+
+Pure numpy, no I/O. :func:`register_pair` estimates ``S_a_b`` (maps chunk b's frame into chunk a's, ``p_a = s R
+p_b + t``, see ``schemas/frames.py``) for one adjacent chunk pair from :class:`OverlapEvidence`: the point maps
+``P_tau(t)`` of every (source tau, target t) pair inside the overlap Omega in both chunks, their confidences, and
+the predicted camera-to-chunk poses of the overlap frames.
+
+Methods (``RegistrationParams.method``):
+
+- ``base-window``: the pose chain through the predicted overlap cameras, scale from the ratio of median overlap
+  depths (``stages.geometry.pose_chain``); fallback level 2 by design. Same result as the naive register stage.
+- ``all-pixels``: baseline (b), unweighted Umeyama on every pixel of the own-time maps ``P_tau(tau)`` of all overlap
+  frames, no confidence gate. Level 1.
+- ``all-pixels-irls``: baseline (c), VGGT-Long's ``weighted_align_point_maps``: keep pixels whose own-time
+  confidences both exceed ``0.1 x min(median c_a, median c_b)``, weights ``sqrt(c_a c_b)``, Huber/Cauchy IRLS. Level 1.
+- ``static``: eq. 1-2 of the paper, closed-form weighted Umeyama on the static anchors, with the fallback hierarchy.
+- ``static-irls``: ``static`` whose fits (level 0 and level 1) are refined by IRLS.
+
+Static anchors (eq. 1), per chunk k in {a, b}, for every source frame tau in Omega and pixel u:
+
+- confidence: the mean confidence of the track over the overlap, ``cbar = mean_t c_tau(t)[u]``, enters through its
+  *excess* over V-DPM's floor, ``e = max(cbar - 1, 0)`` (V-DPM confidences are ``1 + exp(x)``, so ``e`` is
+  ``exp(x)`` averaged). The pixel passes when ``e >= gamma_c * median(e)`` (median over all (tau, u) of the overlap
+  in that chunk). Why: the gate is scale-free (invariant to any rescaling of ``exp(x)``, i.e. to an additive shift
+  of the model's log-confidence, so it transfers between predictors and scenes), does not assume [0, 1], and is
+  not blinded by the ``1 +`` floor: a relative gate on the raw confidence ``c`` itself removes nothing when
+  confidences sit near 1 (the oracle predictor's are ~1.1, real V-DPM's often < 3). When the confidence carries no
+  information (``median(e) <= 1e-6``, e.g. all confidences exactly 1), the gate is disabled and the reason says so.
+- rigidity: the same physical point (pixel u of source frame tau) tracked over t in Omega must stay put:
+  ``max_{t, t'} ||P_tau(t)[u] - P_tau(t')[u]|| < gamma_stat * (chunk k's median overlap depth)``.
+
+A correspondence ``(tau, u)`` is a static anchor when it passes both tests in BOTH chunks; it then contributes
+``P^b_tau(tau)[u] -> P^a_tau(tau)[u]`` with weight ``sqrt(c^a_tau(tau)[u] c^b_tau(tau)[u])`` (eq. 2; the same pixel
+of the same frame is the same physical point in both chunks). Confident (tau, u) that fail the rigidity test in
+either chunk are dynamic supports. ``n_anchors`` / ``n_supports`` count (tau, u) correspondences over all overlap
+frames. ``anchor_mask`` / ``support_mask`` are the (H, W) masks of the FIRST overlap frame Omega[0] (chunk b's
+reference image, a pixel-exact overlay for it); ``anchor_masks`` / ``support_masks`` hold all (|Omega|, H, W).
+
+Fallback hierarchy of the static methods (the reason of every step is recorded in ``fallback_reason``):
+
+0. static anchors: at least ``min_anchors``, spread over at least ``min_spread`` cells of a 4 x 4 image grid (a
+   cell counts when >= 1 % of its (tau, pixel) slots are anchors), well conditioned (``sqrt(l1 / l2)`` of the
+   weighted covariance of the anchor points, the ratio of the two largest principal spreads, <= ``max_condition``:
+   collinear anchors fail, planar ones pass since a plane fixes a Sim(3)), and the fit is finite with a sane scale;
+1. all confident overlap pixels (the gate above, no rigidity test), own-time correspondences, ``sqrt(c c)``
+   weights; at least 3 points, well conditioned, finite, sane scale;
+2. the predicted camera poses (``base-window``), always finite for finite poses.
+
+"Sane scale": ``s / s_depth`` within ``[1 / max_scale_ratio, max_scale_ratio]`` where ``s_depth`` is the ratio of
+median overlap depths (a over b). A single overlap frame carries no rigidity evidence (eq. 1 needs two times): the
+static methods then register at level 1 on all confident pixels and say so.
+
+Residuals: ``residual_before`` / ``residual_after`` are the unweighted RMS of ``||S p_b - p_a||`` over the points
+of the final fit (the subsample actually used; for level 2 all own-time overlap pixels, subsampled), with ``S`` the
+base-window estimate (before) and the returned ``S_a_b`` (after), divided by chunk a's median overlap depth.
+``inlier_ratio`` is the share of those points whose after-residual is below ``inlier_threshold_rel`` x that depth.
+
+Speed: the rigidity test is exact but cheap: per (chunk, tau) it computes the radius ``r = max_t ||P(t) - P(tau)||``
+(|Omega| - 1 differences); ``r >= g`` proves motion, ``2 r < g`` proves rigidity (triangle inequality) and only the
+rare pixels in between get the full pairwise diameter. Fits use at most ``max_points`` correspondences, picked
+deterministically (evenly spaced in (tau, row, column) order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from pipeline.params import StageParams
+from stages.geometry.pose_chain import sim3_from_shared_cameras
+from stages.geometry.sim3 import Sim3, irls_sim3, umeyama_sim3
+
+__all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "register_pair", "rigidity_mask",
+           "confidence_gate"]
+
+Method = Literal["base-window", "all-pixels", "all-pixels-irls", "static", "static-irls"]
+
+SPREAD_GRID = 4
+"""Anchor spread is measured on a SPREAD_GRID x SPREAD_GRID grid of image cells."""
+SPREAD_CELL_FRACTION = 0.01
+"""A grid cell is occupied when at least this share of its (tau, pixel) slots are anchors."""
+VGGT_LONG_CONF_FACTOR = 0.1
+"""VGGT-Long's confidence gate: both confidences > 0.1 x min(median c_a, median c_b) (baseline all-pixels-irls)."""
+UNINFORMATIVE_EXCESS = 1e-6
+"""Median excess confidence (cbar - 1) at or below which the confidence gate is disabled (carries no information)."""
+
+
+class RegistrationParams(StageParams):
+    """Overlap registration of one adjacent chunk pair (see the module docstring for the exact semantics)."""
+
+    method: Method = "static"
+    """base-window (camera pose chain), all-pixels (unweighted Umeyama, baseline b), all-pixels-irls (VGGT-Long,
+    baseline c), static (eq. 1-2 weighted Umeyama on static anchors), static-irls (static + robust IRLS)."""
+    gamma_c: float = Field(0.25, ge=0.0, le=1.0)
+    """Confidence gate: a (tau, u) track passes when its mean excess confidence over the overlap, mean_t c - 1, is at
+    least gamma_c x the overlap's median excess (in both chunks). Scale-free; 0 disables the gate."""
+    gamma_stat: float = Field(0.02, gt=0.0)
+    """Rigidity threshold relative to the chunk's median overlap depth: a point is static when the largest
+    displacement of the same physical point between two overlap times is below gamma_stat x median depth."""
+    min_anchors: int = Field(200, ge=3)
+    """Fewest static anchor correspondences (tau, u) over all overlap frames for a level-0 (static) fit."""
+    min_spread: int = Field(4, ge=1, le=SPREAD_GRID * SPREAD_GRID)
+    """Fewest occupied cells of the 4 x 4 image grid that the static anchors must cover for a level-0 fit."""
+    max_condition: float = Field(100.0, ge=1.0)
+    """Largest allowed sqrt(l1 / l2) of the weighted covariance of the fit points (ratio of the two largest
+    principal spreads): near-collinear point sets do not determine the rotation and fall to the next level."""
+    max_scale_ratio: float = Field(1e3, gt=1.0)
+    """A fit is sane when its scale is within [1/max_scale_ratio, max_scale_ratio] x the median-depth ratio."""
+    irls_kernel: Literal["huber", "cauchy"] = "huber"
+    """Robust kernel of the IRLS methods (VGGT-Long uses Huber)."""
+    irls_delta_rel: float = Field(0.1, gt=0.0)
+    """IRLS kernel width relative to chunk a's median overlap depth (VGGT-Long: 0.1 in its normalised units)."""
+    irls_iterations: int = Field(5, ge=0)
+    """IRLS re-solves after the initial weighted Umeyama (VGGT-Long: at most 5)."""
+    inlier_threshold_rel: float = Field(0.05, gt=0.0)
+    """A fit point is an inlier when its residual is below this fraction of chunk a's median overlap depth."""
+    max_points: int = Field(100_000, ge=3)
+    """Most correspondences a fit uses; more are subsampled deterministically (evenly in (tau, row, col) order)."""
+
+
+@dataclass(frozen=True)
+class OverlapEvidence:
+    """Everything registration needs about one adjacent pair (a, b) and its shared frames Omega."""
+
+    frames: list[int]
+    """Omega: global frame ids of the shared frames, sorted ascending, at least one."""
+    maps_a: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]
+    """(tau, t) -> (P^a_tau(t) (H, W, 3) float32, confidence (H, W) float32) in chunk a's frame, all tau, t in Omega."""
+    maps_b: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]
+    """The same in chunk b's frame."""
+    T_a_cam: np.ndarray
+    """(|Omega|, 4, 4) predicted camera-to-chunk-a poses of the overlap frames, in ``frames`` order."""
+    T_b_cam: np.ndarray
+    """(|Omega|, 4, 4) predicted camera-to-chunk-b poses."""
+
+
+@dataclass(frozen=True)
+class PairRegistration:
+    """The registration of one pair and the evidence behind it."""
+
+    S_a_b: Sim3
+    method: str
+    fallback_level: int
+    """0 static anchors, 1 all (confident) overlap pixels, 2 predicted camera poses."""
+    fallback_reason: str
+    n_anchors: int
+    """Static anchor correspondences (tau, u) over all overlap frames (0 for the non-static methods)."""
+    n_supports: int
+    """Dynamic supports: confident (tau, u) that failed the rigidity test (0 for the non-static methods)."""
+    residual_before: float
+    residual_after: float
+    inlier_ratio: float
+    anchor_mask: np.ndarray
+    """(H, W) bool static anchors of the first overlap frame Omega[0]."""
+    support_mask: np.ndarray
+    """(H, W) bool dynamic supports of the first overlap frame Omega[0]."""
+    anchor_masks: np.ndarray
+    """(|Omega|, H, W) bool static anchors of every overlap frame."""
+    support_masks: np.ndarray
+    """(|Omega|, H, W) bool dynamic supports of every overlap frame."""
+    n_points: int
+    """Correspondences available to the final fit before subsampling (0 for level 2)."""
+    median_depth_a: float
+    """Chunk a's median overlap depth: the unit of every relative threshold and residual."""
+    scale_depth_ratio: float
+    """Ratio of median overlap depths a / b: base-window's scale and the reference of the scale sanity check."""
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D array via one partition (np.median's two-kth partition is ~8x slower)."""
+    n = x.size
+    if n == 0:
+        return float("nan")
+    k = n // 2
+    p = np.partition(x, k)
+    hi = float(p[k])
+    if n % 2:
+        return hi
+    return 0.5 * (float(p[:k].max()) + hi)
+
+
+def _validate(ev: OverlapEvidence) -> tuple[list[int], int, int]:
+    frames = [int(f) for f in ev.frames]
+    if not frames:
+        raise ValueError("register_pair: the overlap has no frames")
+    if frames != sorted(set(frames)):
+        raise ValueError(f"register_pair: overlap frames must be sorted and unique, got {frames}")
+    O = len(frames)
+    for name, T in (("T_a_cam", ev.T_a_cam), ("T_b_cam", ev.T_b_cam)):
+        if np.shape(T) != (O, 4, 4):
+            raise ValueError(f"register_pair: {name} has shape {np.shape(T)}, expected ({O}, 4, 4)")
+    p0, _ = ev.maps_a.get((frames[0], frames[0]), (None, None))
+    if p0 is None:
+        raise ValueError(f"register_pair: chunk a has no map P_{frames[0]}({frames[0]})")
+    H, W = int(p0.shape[0]), int(p0.shape[1])
+    for chunk, maps in (("a", ev.maps_a), ("b", ev.maps_b)):
+        for tau in frames:
+            for t in frames:
+                item = maps.get((tau, t))
+                if item is None:
+                    raise ValueError(f"register_pair: chunk {chunk} is missing P_{tau}({t}) (needs every tau, t in "
+                                     f"the overlap {frames[0]}..{frames[-1]})")
+                p, c = item
+                if p.shape != (H, W, 3) or c.shape != (H, W):
+                    raise ValueError(f"register_pair: chunk {chunk} P_{tau}({t}) has shape {p.shape} / conf "
+                                     f"{c.shape}, expected ({H}, {W}, 3) / ({H}, {W})")
+    return frames, H, W
+
+
+def _as_f32(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def _own_depths(points: list[np.ndarray], T_cam: np.ndarray) -> np.ndarray:
+    """Camera z of each own-time map in its own camera, concatenated: (|Omega| * H * W,) float32."""
+    out = []
+    for p, T in zip(points, np.asarray(T_cam, dtype=np.float64)):
+        T_cam_chunk = np.linalg.inv(T)
+        row = T_cam_chunk[2, :3].astype(np.float32)
+        out.append(p @ row + np.float32(T_cam_chunk[2, 3]))
+    return np.concatenate(out)
+
+
+def _median_depths(own_a: list[np.ndarray], own_b: list[np.ndarray], T_a: np.ndarray,
+                   T_b: np.ndarray) -> tuple[float, float, float]:
+    """(median depth a, median depth b, ratio a / b) over pixels with positive depth in both chunks.
+
+    The ratio is ``pose_chain.depth_scale_ratio`` (1.0 when fewer than 3 pixels qualify). Without enough positive
+    depths the medians fall back to the median distance of the points from the chunk origin (never 0).
+    """
+    da, db = _own_depths(own_a, T_a), _own_depths(own_b, T_b)
+    ok = (da > 0) & (db > 0)
+    if int(ok.sum()) >= 3:
+        ma, mb = _median(da[ok]), _median(db[ok])
+        return ma, mb, ma / mb
+    tiny = 1e-12
+    ma = max(_median(np.linalg.norm(np.concatenate(own_a), axis=1)), tiny)
+    mb = max(_median(np.linalg.norm(np.concatenate(own_b), axis=1)), tiny)
+    return ma, mb, 1.0
+
+
+_ONES3 = np.ones(3, np.float32)
+
+
+def _sq_norm(d: np.ndarray) -> np.ndarray:
+    """Squared norms of (..., 3) float32 vectors, in place on d: (N,) (a BLAS gemv, 2x faster than einsum)."""
+    d *= d
+    return d.reshape(-1, 3) @ _ONES3
+
+
+def rigidity_mask(track: list[np.ndarray], own: int, threshold: float) -> np.ndarray:
+    """Eq. 1 rigidity of one source frame: True where ``max_{t, t'} ||P(t) - P(t')|| < threshold``.
+
+    ``track``: the maps P_tau(t) (H, W, 3) of one source frame tau for every overlap time t; ``own``: the index of
+    t = tau in it. Exact: the radius ``r = max_t ||P(t) - P(own)||`` bounds the diameter D by ``r <= D <= 2 r``, so
+    only pixels with ``r < threshold <= 2 r`` need the full pairwise maximum. Returns (H, W) bool.
+    """
+    H, W = track[0].shape[:2]
+    g2 = np.float32(threshold) ** 2
+    if len(track) < 2:
+        return np.ones((H, W), bool)
+    base = track[own]
+    r2 = np.zeros(H * W, np.float32)
+    for j, p in enumerate(track):
+        if j != own:
+            np.maximum(r2, _sq_norm(np.subtract(p, base)), out=r2)
+    static = 4.0 * r2 < g2
+    if len(track) > 2:
+        amb = np.flatnonzero(~static & (r2 < g2))
+        if amb.size:
+            P = np.stack([p.reshape(-1, 3)[amb] for p in track])  # (O, k, 3)
+            d2 = np.zeros(amb.size, np.float32)
+            for i in range(len(track)):
+                for j in range(i + 1, len(track)):
+                    if own in (i, j):
+                        continue  # already in r2
+                    np.maximum(d2, _sq_norm(P[i] - P[j]), out=d2)
+            static[amb] = np.maximum(d2, r2[amb]) < g2
+    return static.reshape(H, W)
+
+
+def confidence_gate(cbar: np.ndarray, gamma_c: float) -> tuple[np.ndarray, bool]:
+    """Eq. 1 confidence test on mean overlap confidences ``cbar`` (any shape): ``(passes, informative)``.
+
+    Passes when ``max(cbar - 1, 0) >= gamma_c * median(max(cbar - 1, 0))``; when that median is
+    <= ``UNINFORMATIVE_EXCESS`` the confidence carries no information and everything passes (informative False).
+    """
+    e = np.maximum(cbar - np.float32(1.0), np.float32(0.0))
+    flat = e.reshape(-1)
+    med = _median(flat[:: max(1, flat.size // (1 << 18))])  # a deterministic subsample is plenty for a gate
+    if not med > UNINFORMATIVE_EXCESS:
+        return np.ones(e.shape, bool), False
+    return e >= np.float32(gamma_c * med), True
+
+
+def _gather(views: list[np.ndarray], idx: np.ndarray, n_pix: int) -> np.ndarray:
+    """Rows ``idx`` (sorted flat (tau, pixel) indices) of the per-frame arrays ``views`` (each (n_pix, ...))."""
+    bounds = np.searchsorted(idx, np.arange(len(views) + 1) * n_pix)
+    parts = [views[j][idx[bounds[j]:bounds[j + 1]] - j * n_pix] for j in range(len(views))]
+    return np.concatenate(parts)
+
+
+def _subsample(idx: np.ndarray, max_points: int) -> np.ndarray:
+    if idx.size <= max_points:
+        return idx
+    return idx[np.linspace(0, idx.size - 1, max_points).astype(np.int64)]
+
+
+def _condition(src: np.ndarray, w: np.ndarray | None) -> float:
+    """sqrt(l1 / l2) of the (weighted) covariance of ``src``: inf for collinear or coincident points."""
+    x = src.astype(np.float64)
+    u = np.full(len(x), 1.0 / len(x)) if w is None else w / w.sum()
+    mu = u @ x
+    xc = x - mu
+    C = (xc * u[:, None]).T @ xc
+    lam = np.linalg.eigvalsh(C)  # ascending
+    if not (np.all(np.isfinite(lam)) and lam[1] > 1e-12 * max(lam[2], np.finfo(float).tiny)):
+        return float("inf")
+    return float(np.sqrt(lam[2] / lam[1]))
+
+
+@dataclass
+class _Fit:
+    S: Sim3 | None
+    src: np.ndarray
+    dst: np.ndarray
+    why_not: str  # "" when S is usable
+
+
+def _rms_rel(src: np.ndarray, dst: np.ndarray, S: Sim3, unit: float) -> tuple[float, np.ndarray]:
+    r = S.apply(src.astype(np.float64)) - dst
+    rel = np.sqrt(np.einsum("ij,ij->i", r, r)) / unit
+    return float(np.sqrt(np.mean(rel ** 2))), rel
+
+
+def _fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None, irls: bool, p: RegistrationParams,
+         med_a: float, s_ref: float, check_condition: bool = True) -> _Fit:
+    """Weighted Umeyama (or IRLS), then the finite / scale / conditioning checks; never raises for bad data."""
+    if len(src) < 3:
+        return _Fit(None, src, dst, f"only {len(src)} points")
+    if check_condition:
+        cond = _condition(src, w)
+        if not cond <= p.max_condition:
+            return _Fit(None, src, dst, f"ill-conditioned (principal spread ratio {cond:.3g} > max_condition "
+                                        f"{p.max_condition:g})")
+    try:
+        if irls:
+            S, _ = irls_sim3(src, dst, w, kernel=p.irls_kernel, delta=p.irls_delta_rel * med_a,
+                             iterations=p.irls_iterations)
+        else:
+            S = umeyama_sim3(src, dst, w)
+    except ValueError as exc:
+        return _Fit(None, src, dst, f"fit failed ({exc})")
+    if not S.is_finite():
+        return _Fit(None, src, dst, "fit is not finite")
+    ratio = S.scale / s_ref
+    if not (1.0 / p.max_scale_ratio <= ratio <= p.max_scale_ratio):
+        return _Fit(None, src, dst, f"scale {S.scale:.3g} is {ratio:.3g} x the depth-ratio estimate {s_ref:.3g} "
+                                    f"(outside 1/{p.max_scale_ratio:g}..{p.max_scale_ratio:g})")
+    return _Fit(S, src, dst, "")
+
+
+# ------------------------------------------------------------------------------------------------ main
+def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegistration:
+    """``S_a_b`` for one adjacent chunk pair from its overlap evidence (see the module docstring)."""
+    p = params
+    frames, H, W = _validate(ev)
+    O, N = len(frames), H * W
+    own_a = [_as_f32(ev.maps_a[(f, f)][0]).reshape(N, 3) for f in frames]
+    own_b = [_as_f32(ev.maps_b[(f, f)][0]).reshape(N, 3) for f in frames]
+    T_a = np.asarray(ev.T_a_cam, dtype=np.float64)
+    T_b = np.asarray(ev.T_b_cam, dtype=np.float64)
+    med_a, med_b, s_depth = _median_depths(own_a, own_b, T_a, T_b)
+    S_bw = sim3_from_shared_cameras(T_a, T_b, s_depth)
+    if not S_bw.is_finite():  # cannot happen for finite rigid poses; never return NaN anyway
+        S_bw = Sim3(s_depth, np.eye(3), np.zeros(3))
+
+    empty = np.zeros((O, H, W), bool)
+    n_anchors = n_supports = 0
+    anchors = supports = empty
+    all_idx = np.arange(O * N)
+
+    def all_pixel_pairs() -> tuple[np.ndarray, np.ndarray]:
+        sub = _subsample(all_idx, p.max_points)
+        return _gather(own_b, sub, N), _gather(own_a, sub, N)
+
+    def own_conf(maps: dict, idx: np.ndarray) -> np.ndarray:
+        return _gather([_as_f32(maps[(f, f)][1]).reshape(N) for f in frames], idx, N).astype(np.float64)
+
+    def weighted_pairs(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sub = _subsample(idx, p.max_points)
+        w = np.sqrt(own_conf(ev.maps_a, sub) * own_conf(ev.maps_b, sub))
+        return _gather(own_b, sub, N), _gather(own_a, sub, N), w
+
+    fit: _Fit | None = None
+    level = 2
+    n_points = 0
+    reasons: list[str] = []
+
+    if p.method == "base-window":
+        reasons.append("base-window: predicted overlap camera poses by design")
+    elif p.method == "all-pixels":
+        src, dst = all_pixel_pairs()
+        fit = _fit(src, dst, None, False, p, med_a, s_depth, check_condition=False)
+        n_points, level = O * N, 1
+        reasons.append(f"all-pixels: unweighted Umeyama on all {O * N} overlap pixels of {O} frame(s), no "
+                       "confidence gate")
+    elif p.method == "all-pixels-irls":
+        ca = np.stack([_as_f32(ev.maps_a[(f, f)][1]) for f in frames]).reshape(-1)
+        cb = np.stack([_as_f32(ev.maps_b[(f, f)][1]) for f in frames]).reshape(-1)
+        thr = VGGT_LONG_CONF_FACTOR * min(_median(ca), _median(cb))
+        idx = np.flatnonzero((ca > thr) & (cb > thr))
+        src, dst, w = weighted_pairs(idx)
+        fit = _fit(src, dst, w, True, p, med_a, s_depth, check_condition=False)
+        n_points, level = idx.size, 1
+        reasons.append(f"all-pixels-irls (VGGT-Long): {idx.size} of {O * N} pixels with both confidences > "
+                       f"{VGGT_LONG_CONF_FACTOR:g} x min median confidence ({thr:.3g}), sqrt(c_a c_b) weights, "
+                       f"{p.irls_kernel} IRLS delta {p.irls_delta_rel:g} x median depth, {p.irls_iterations} "
+                       "iterations")
+    else:  # static, static-irls
+        irls = p.method == "static-irls"
+        cbar_a = np.stack([sum(_as_f32(ev.maps_a[(tau, t)][1]) for t in frames) for tau in frames]) / np.float32(O)
+        cbar_b = np.stack([sum(_as_f32(ev.maps_b[(tau, t)][1]) for t in frames) for tau in frames]) / np.float32(O)
+        ok_a, inf_a = confidence_gate(cbar_a, p.gamma_c)
+        ok_b, inf_b = confidence_gate(cbar_b, p.gamma_c)
+        confident = ok_a & ok_b
+        n_conf = int(confident.sum())
+        gate_note = ""
+        if not (inf_a and inf_b):
+            which = " and ".join(c for c, i in (("a", inf_a), ("b", inf_b)) if not i)
+            gate_note = f" (confidence of chunk {which} is uninformative: gate disabled)"
+        level1_reason = ""
+        if O == 1:
+            level1_reason = (f"single overlap frame {frames[0]}: no rigidity evidence (eq. 1 needs >= 2 shared "
+                             "frames)")
+        else:
+            rigid = np.empty((O, H, W), bool)
+            for j, tau in enumerate(frames):
+                track_a = [_as_f32(ev.maps_a[(tau, t)][0]) for t in frames]
+                track_b = [_as_f32(ev.maps_b[(tau, t)][0]) for t in frames]
+                rigid[j] = rigidity_mask(track_a, j, p.gamma_stat * med_a)
+                rigid[j] &= rigidity_mask(track_b, j, p.gamma_stat * med_b)
+            anchors = confident & rigid
+            supports = confident & ~rigid
+            n_anchors, n_supports = int(anchors.sum()), int(supports.sum())
+            moved = 100.0 * n_supports / max(n_conf, 1)
+            cells = _occupied_cells(anchors)
+            if n_anchors < p.min_anchors:
+                level1_reason = (f"only {n_anchors} static anchors (< min_anchors {p.min_anchors}): {moved:.0f}% of "
+                                 f"{n_conf} confident pixels moved more than gamma_stat {p.gamma_stat:g} x median "
+                                 f"depth{gate_note}")
+            elif cells < p.min_spread:
+                level1_reason = (f"{n_anchors} static anchors cover only {cells} of {SPREAD_GRID ** 2} grid cells "
+                                 f"(< min_spread {p.min_spread})")
+            else:
+                idx = np.flatnonzero(anchors)
+                src, dst, w = weighted_pairs(idx)
+                fit = _fit(src, dst, w, irls, p, med_a, s_depth)
+                if fit.S is not None:
+                    level, n_points = 0, n_anchors
+                    reasons.append(f"{p.method}: {n_anchors} anchors over {O} frames ({100 - moved:.0f}% of "
+                                   f"{n_conf} confident pixels static), {cells}/{SPREAD_GRID ** 2} grid cells"
+                                   f"{gate_note}")
+                else:
+                    level1_reason = f"{n_anchors} static anchors: {fit.why_not}"
+        if level1_reason:
+            idx = np.flatnonzero(confident)
+            src, dst, w = weighted_pairs(idx)
+            fit = _fit(src, dst, w, irls, p, med_a, s_depth)
+            if fit.S is not None:
+                level, n_points = 1, n_conf
+                reasons.append(f"{level1_reason}; fell back to all {n_conf} confident overlap pixels"
+                               f"{' with IRLS' if irls else ''}{gate_note if O == 1 else ''}")
+            else:
+                reasons.append(f"{level1_reason}; all {n_conf} confident pixels: {fit.why_not}")
+
+    if fit is not None and fit.S is not None:
+        S, src, dst = fit.S, fit.src, fit.dst
+    else:
+        if fit is not None and p.method in ("all-pixels", "all-pixels-irls"):
+            reasons.append(fit.why_not)
+        if p.method != "base-window":
+            reasons.append("fell back to predicted camera poses (base-window)")
+            level = 2
+        S = S_bw
+        n_points = 0
+        src, dst = all_pixel_pairs()
+
+    before, _ = _rms_rel(src, dst, S_bw, med_a)
+    after, per_point = _rms_rel(src, dst, S, med_a)
+    return PairRegistration(
+        S_a_b=S, method=p.method, fallback_level=level, fallback_reason="; ".join(reasons),
+        n_anchors=n_anchors, n_supports=n_supports, residual_before=before, residual_after=after,
+        inlier_ratio=float(np.mean(per_point < p.inlier_threshold_rel)),
+        anchor_mask=anchors[0].copy(), support_mask=supports[0].copy(), anchor_masks=anchors, support_masks=supports,
+        n_points=int(n_points), median_depth_a=float(med_a), scale_depth_ratio=float(s_depth))
+
+
+def _occupied_cells(anchors: np.ndarray) -> int:
+    """Cells of the SPREAD_GRID x SPREAD_GRID image grid where >= SPREAD_CELL_FRACTION of the (tau, pixel) slots
+    are anchors."""
+    O, H, W = anchors.shape
+    counts = anchors.sum(axis=0, dtype=np.int64)
+    rows = np.linspace(0, H, SPREAD_GRID + 1).astype(int)
+    cols = np.linspace(0, W, SPREAD_GRID + 1).astype(int)
+    n = 0
+    for i in range(SPREAD_GRID):
+        for j in range(SPREAD_GRID):
+            area = (rows[i + 1] - rows[i]) * (cols[j + 1] - cols[j]) * O
+            if area == 0:
+                continue
+            c = int(counts[rows[i]:rows[i + 1], cols[j]:cols[j + 1]].sum())
+            if c > 0 and c >= SPREAD_CELL_FRACTION * area:
+                n += 1
+    return n
