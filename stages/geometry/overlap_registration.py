@@ -170,13 +170,20 @@ class PairRegistration:
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def _median(x: np.ndarray) -> float:
-    """np.median of a 1-D array via one partition (np.median's two-kth partition is ~8x slower)."""
+def _median(x: np.ndarray, overwrite: bool = False) -> float:
+    """np.median of a 1-D array via one partition (np.median's two-kth partition is ~8x slower).
+
+    ``overwrite=True`` partitions ``x`` in place (for temporaries).
+    """
     n = x.size
     if n == 0:
         return float("nan")
     k = n // 2
-    p = np.partition(x, k)
+    if overwrite:
+        x.partition(k)
+        p = x
+    else:
+        p = np.partition(x, k)
     hi = float(p[k])
     if n % 2:
         return hi
@@ -217,12 +224,17 @@ def _as_f32(a: np.ndarray) -> np.ndarray:
 
 def _own_depths(points: list[np.ndarray], T_cam: np.ndarray) -> np.ndarray:
     """Camera z of each own-time map in its own camera, concatenated: (|Omega| * H * W,) float32."""
-    out = []
-    for p, T in zip(points, np.asarray(T_cam, dtype=np.float64)):
+    n = points[0].shape[0]
+    out = np.empty(len(points) * n, np.float32)
+    for j, (p, T) in enumerate(zip(points, np.asarray(T_cam, dtype=np.float64))):
         T_cam_chunk = np.linalg.inv(T)
-        row = T_cam_chunk[2, :3].astype(np.float32)
-        out.append(p @ row + np.float32(T_cam_chunk[2, 3]))
-    return np.concatenate(out)
+        r = T_cam_chunk[2, :3].astype(np.float32)
+        z = out[j * n:(j + 1) * n]
+        np.multiply(p[:, 0], r[0], out=z)
+        z += p[:, 1] * r[1]
+        z += p[:, 2] * r[2]
+        z += np.float32(T_cam_chunk[2, 3])
+    return out
 
 
 def _median_depths(own_a: list[np.ndarray], own_b: list[np.ndarray], T_a: np.ndarray,
@@ -235,7 +247,7 @@ def _median_depths(own_a: list[np.ndarray], own_b: list[np.ndarray], T_a: np.nda
     da, db = _own_depths(own_a, T_a), _own_depths(own_b, T_b)
     ok = (da > 0) & (db > 0)
     if int(ok.sum()) >= 3:
-        ma, mb = _median(da[ok]), _median(db[ok])
+        ma, mb = _median(da[ok], overwrite=True), _median(db[ok], overwrite=True)
         return ma, mb, ma / mb
     tiny = 1e-12
     ma = max(_median(np.linalg.norm(np.concatenate(own_a), axis=1)), tiny)
@@ -243,13 +255,21 @@ def _median_depths(own_a: list[np.ndarray], own_b: list[np.ndarray], T_a: np.nda
     return ma, mb, 1.0
 
 
-_ONES3 = np.ones(3, np.float32)
-
-
+# Hot loops use ufuncs only, never BLAS: multithreaded OpenBLAS on (N, 3) x (3,) products is barely faster when
+# the machine is idle and 5-10x slower when other processes hold the cores (measured on 2 CPUs).
 def _sq_norm(d: np.ndarray) -> np.ndarray:
-    """Squared norms of (..., 3) float32 vectors, in place on d: (N,) (a BLAS gemv, 2x faster than einsum)."""
-    d *= d
-    return d.reshape(-1, 3) @ _ONES3
+    """Squared norms of (..., 3) float32 vectors, computed in place on ``d``: (N,)."""
+    np.multiply(d, d, out=d)
+    s = np.add(d[..., 0], d[..., 1])
+    s += d[..., 2]
+    return s.reshape(-1)
+
+
+def _apply(S: Sim3, x: np.ndarray) -> np.ndarray:
+    """``S.apply`` for (N, 3) points in float64 without BLAS (see above)."""
+    A = S.scale * S.R
+    x = x.astype(np.float64, copy=False)
+    return x[:, 0:1] * A[:, 0] + x[:, 1:2] * A[:, 1] + x[:, 2:3] * A[:, 2] + S.t
 
 
 def rigidity_mask(track: list[np.ndarray], own: int, threshold: float) -> np.ndarray:
@@ -265,21 +285,23 @@ def rigidity_mask(track: list[np.ndarray], own: int, threshold: float) -> np.nda
         return np.ones((H, W), bool)
     base = track[own]
     r2 = np.zeros(H * W, np.float32)
+    buf = np.empty_like(base)  # one scratch buffer: fresh multi-MB temporaries cost page faults every time
     for j, p in enumerate(track):
         if j != own:
-            np.maximum(r2, _sq_norm(np.subtract(p, base)), out=r2)
+            np.maximum(r2, _sq_norm(np.subtract(p, base, out=buf)), out=r2)
+    if len(track) == 2:
+        return (r2 < g2).reshape(H, W)  # the radius is the diameter
     static = 4.0 * r2 < g2
-    if len(track) > 2:
-        amb = np.flatnonzero(~static & (r2 < g2))
-        if amb.size:
-            P = np.stack([p.reshape(-1, 3)[amb] for p in track])  # (O, k, 3)
-            d2 = np.zeros(amb.size, np.float32)
-            for i in range(len(track)):
-                for j in range(i + 1, len(track)):
-                    if own in (i, j):
-                        continue  # already in r2
-                    np.maximum(d2, _sq_norm(P[i] - P[j]), out=d2)
-            static[amb] = np.maximum(d2, r2[amb]) < g2
+    amb = np.flatnonzero(~static & (r2 < g2))
+    if amb.size:
+        P = np.stack([p.reshape(-1, 3)[amb] for p in track])  # (O, k, 3)
+        d2 = np.zeros(amb.size, np.float32)
+        for i in range(len(track)):
+            for j in range(i + 1, len(track)):
+                if own in (i, j):
+                    continue  # already in r2
+                np.maximum(d2, _sq_norm(P[i] - P[j]), out=d2)
+        static[amb] = np.maximum(d2, r2[amb]) < g2
     return static.reshape(H, W)
 
 
@@ -311,12 +333,18 @@ def _subsample(idx: np.ndarray, max_points: int) -> np.ndarray:
 
 
 def _condition(src: np.ndarray, w: np.ndarray | None) -> float:
-    """sqrt(l1 / l2) of the (weighted) covariance of ``src``: inf for collinear or coincident points."""
-    x = src.astype(np.float64)
-    u = np.full(len(x), 1.0 / len(x)) if w is None else w / w.sum()
-    mu = u @ x
+    """sqrt(l1 / l2) of the (weighted) covariance of ``src``: inf for collinear or coincident points.
+
+    Estimated on at most 20 000 evenly spaced points (a 3 x 3 covariance needs no more), without BLAS.
+    """
+    sub = _subsample(np.arange(len(src)), 20_000)
+    x = src[sub].astype(np.float64)
+    u = np.full(len(x), 1.0 / len(x)) if w is None else w[sub] / w[sub].sum()
+    if not np.isfinite(u).all():
+        return float("inf")
+    mu = np.einsum("n,nk->k", u, x)
     xc = x - mu
-    C = (xc * u[:, None]).T @ xc
+    C = np.einsum("n,ni,nj->ij", u, xc, xc)
     lam = np.linalg.eigvalsh(C)  # ascending
     if not (np.all(np.isfinite(lam)) and lam[1] > 1e-12 * max(lam[2], np.finfo(float).tiny)):
         return float("inf")
@@ -332,8 +360,8 @@ class _Fit:
 
 
 def _rms_rel(src: np.ndarray, dst: np.ndarray, S: Sim3, unit: float) -> tuple[float, np.ndarray]:
-    r = S.apply(src.astype(np.float64)) - dst
-    rel = np.sqrt(np.einsum("ij,ij->i", r, r)) / unit
+    r = _apply(S, src) - dst
+    rel = np.sqrt(_sq_norm(r)) / unit
     return float(np.sqrt(np.mean(rel ** 2))), rel
 
 

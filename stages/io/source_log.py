@@ -141,6 +141,8 @@ class SourceLog:
             lo, hi = None, None  # single-frame log: the nearest depth at any distance
         else:
             lo, hi = start_ns - tol, end_ns + tol  # every depth within tol of a frame in range
+        if sel.calibration_topic is not None:
+            self._load_calibration(start_ns, end_ns)
         images, depths = [], []
         for _, channel, message in self._iter(topics, lo, hi):
             if channel.topic == sel.image_topic:
@@ -391,25 +393,50 @@ class SourceLog:
         except Exception as exc:
             raise self._undecodable(topic, info.schema_name, message.log_time, exc) from exc
 
+    def _load_calibration(self, start_ns: int, end_ns: int) -> None:
+        """Calibrations in [start - 1 s, end + 1 s], else the nearest one before or after: reading only that
+        window keeps a chunk's read cost independent of the video length."""
+        topic = self.selection.calibration_topic
+        window = 1_000_000_000
+        messages = list(m for _, _, m in self._iter([topic], start_ns - window, end_ns + window))
+        if not messages:
+            before = next(self._iter_reverse([topic], start_ns), None)
+            after = next((m for _, _, m in self._iter([topic], end_ns, None)), None)
+            messages = [m for m in (before, after) if m is not None]
+        times, Ks = [], []
+        for message in messages:
+            try:
+                msg = self._decoder(self._channels[topic].id)(message.data)
+                K = np.asarray(_get(msg, "K", "k"), dtype=np.float64).reshape(3, 3)
+                size = (int(_get(msg, "width") or 0), int(_get(msg, "height") or 0))
+            except Exception as exc:
+                raise self._undecodable(topic, self._channels[topic].schema_name, message.log_time, exc) from exc
+            if K[0, 0] <= 0 or K[1, 1] <= 0:
+                continue  # ROS: an all-zero K means "uncalibrated"
+            K.setflags(write=False)
+            times.append(message.log_time)
+            Ks.append((K, size))
+        self._calibration = (np.array(times, dtype=np.int64), Ks)
+
+    def _iter_reverse(self, topics: list[str], end_ns: int) -> Iterator[Message]:
+        """Messages at or before ``end_ns``, newest first (for the nearest earlier calibration)."""
+        with open(self.path, "rb") as fh:
+            reader = make_reader(fh, validate_crcs=True)
+            if hasattr(reader, "_summary"):
+                reader._summary = self._summary
+            try:
+                for _, _, message in reader.iter_messages(topics=topics, ending_at=end_ns, log_time_order=True,
+                                                          reverse=True):
+                    yield message
+            except Exception as exc:
+                raise self._corrupt(exc) from exc
+
     def _K_at(self, t: int, shape: tuple[int, ...]) -> np.ndarray | None:
         topic = self.selection.calibration_topic
         if topic is None:
             return None
         if self._calibration is None:
-            times, Ks = [], []
-            for _, _, message in self._iter([topic]):
-                try:
-                    msg = self._decoder(self._channels[topic].id)(message.data)
-                    K = np.asarray(_get(msg, "K", "k"), dtype=np.float64).reshape(3, 3)
-                    size = (int(_get(msg, "width") or 0), int(_get(msg, "height") or 0))
-                except Exception as exc:
-                    raise self._undecodable(topic, self._channels[topic].schema_name, message.log_time, exc) from exc
-                if K[0, 0] <= 0 or K[1, 1] <= 0:
-                    continue  # ROS: an all-zero K means "uncalibrated"
-                K.setflags(write=False)
-                times.append(message.log_time)
-                Ks.append((K, size))
-            self._calibration = (np.array(times, dtype=np.int64), Ks)
+            self._load_calibration(t, t)
         times, Ks = self._calibration
         j = _nearest(times, t)
         if j is None:

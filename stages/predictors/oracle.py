@@ -20,7 +20,8 @@ s_k..e_k (u_tau = (tau - s_k) / (S - 1) in [0, 1] is the position inside the chu
    point seen from two chunks thus lands in inconsistent places, and that error is coherent over the object so
    it does not average out. Dynamic pixels also get extra depth noise (``dynamic_std``).
 5. Confidence C = 1 + exp(x): x decreases with the expected relative error of the pixel (the noise terms the
-   simulator knows) plus jitter (``conf_jitter``), so it is informative but imperfect. For a random
+   simulator knows, growing with depth beyond ``far_depth_rel`` x the median depth, e.g. sky) plus jitter
+   (``conf_jitter``), so it is informative but imperfect. For a random
    ``overconfident_fraction`` of the dynamic objects per chunk the rigid object error is *not* reflected in
    the confidence: predictors are overconfident on moving foreground, so confidence weighting alone cannot
    remove that error, while a rigidity test across overlap times can.
@@ -46,13 +47,13 @@ class OracleParams(StageParams):
     """Base seed of the simulated errors (combined with the chunk index)."""
     scale_range: tuple[float, float] = (0.5, 2.0)
     """Range of the random per-chunk scale (log-uniform): chunks agree only up to Sim(3)."""
-    pose_rot_deg: float = Field(0.15, ge=0)
+    pose_rot_deg: float = Field(0.1, ge=0)
     """Camera rotation error added per frame step inside a chunk (random walk), degrees."""
-    pose_trans_rel: float = Field(0.002, ge=0)
+    pose_trans_rel: float = Field(0.0015, ge=0)
     """Camera translation error per frame step, relative to the chunk's median depth."""
-    iid_std: float = Field(0.006, ge=0)
+    iid_std: float = Field(0.005, ge=0)
     """Independent per-pixel depth noise, relative to depth."""
-    field_std: float = Field(0.012, ge=0)
+    field_std: float = Field(0.01, ge=0)
     """Spatially smooth depth error field, relative to depth."""
     field_cells: int = Field(5, ge=1)
     """Correlation length of the smooth field: about image width / field_cells."""
@@ -60,21 +61,21 @@ class OracleParams(StageParams):
     """Frame-to-frame AR(1) coefficient of the smooth field (temporal correlation)."""
     scale_drift: float = Field(0.01, ge=0)
     """Std of the per-chunk depth scale drift reached at the chunk's last frame."""
-    edge_boost: float = Field(1.0, ge=0)
+    edge_boost: float = Field(0.5, ge=0)
     """Extra error factor at the chunk's first and last frames (quadratic in distance from the middle)."""
-    boundary_std: float = Field(0.05, ge=0)
+    boundary_std: float = Field(0.03, ge=0)
     """Extra depth noise within boundary_px of occlusion boundaries, relative to depth."""
     boundary_px: int = Field(1, ge=0)
     """Width of the occlusion-boundary band, pixels."""
     dynamic_std: float = Field(0.01, ge=0)
     """Extra depth noise on moving objects, relative to depth."""
-    dynamic_offset_rel: float = Field(0.05, ge=0)
+    dynamic_offset_rel: float = Field(0.08, ge=0)
     """Per-chunk rigid placement error of each moving object, relative to its depth (mostly along the ray)."""
     dynamic_rot_deg: float = Field(3.0, ge=0)
     """Per-chunk rotation error of each moving object about its centroid, degrees."""
     dynamic_drift: float = Field(0.5, ge=0)
     """How much the object error grows over the chunk's target time (fraction of the initial error)."""
-    overconfident_fraction: float = Field(0.5, ge=0, le=1)
+    overconfident_fraction: float = Field(0.7, ge=0, le=1)
     """Share of moving objects whose placement error the confidence does not reveal."""
     temporal_jitter: float = Field(0.002, ge=0)
     """Relative noise of static points between target times of the same source frame."""
@@ -84,6 +85,8 @@ class OracleParams(StageParams):
     """Noise on the log-confidence (lower = more informative)."""
     focal_error: float = Field(0.01, ge=0)
     """Relative focal-length error of the predicted intrinsics."""
+    far_depth_rel: float = Field(4.0, gt=0)
+    """Beyond this multiple of the median depth (e.g. sky) the confidence drops with depth."""
 
 
 def _small_rotation(rng: np.random.Generator, std_rad: float) -> np.ndarray:
@@ -181,8 +184,13 @@ class OraclePredictor:
             expected = np.sqrt(p.iid_std ** 2 + p.field_std ** 2 + boundary * p.boundary_std ** 2
                                + dyn * p.dynamic_std ** 2) * edge[j]
             for o in dyn_ids:
-                if not obj_err[o]["overconfident"]:
-                    expected = np.where(g.object_id == o, np.hypot(expected, p.dynamic_offset_rel), expected)
+                on_o = g.object_id == o
+                if obj_err[o]["overconfident"]:  # confidence as if the pixel were static
+                    expected = np.where(on_o, np.sqrt(p.iid_std ** 2 + p.field_std ** 2 + boundary * p.boundary_std ** 2)
+                                        * edge[j], expected)
+                else:
+                    expected = np.where(on_o, np.hypot(expected, p.dynamic_offset_rel), expected)
+            expected = expected * np.maximum(1.0, g.depth_m / (p.far_depth_rel * median_depth))
             per_source[i] = (noise.astype(np.float32), expected.astype(np.float32), dyn, g)
 
         points, confidence = {}, {}
@@ -206,7 +214,7 @@ class OraclePredictor:
             X = cam_center + (X - cam_center) * (1.0 + rel)[..., None]
             X = X @ E[j, :3, :3].T + E[j, :3, 3]
             points[(i, t)] = (sigma * X).astype(np.float32)
-            x = -p.conf_gain * np.log(expected / ref) + rng.normal(0.0, p.conf_jitter, expected.shape)
+            x = -p.conf_gain * np.log(np.maximum(expected, 1e-6) / ref) + rng.normal(0.0, p.conf_jitter, expected.shape)
             confidence[(i, t)] = (1.0 + np.exp(np.clip(x, -20, 20))).astype(np.float32)
 
         T_pred = np.einsum("sij,sjk->sik", E, T_chunk_cam)
