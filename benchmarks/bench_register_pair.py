@@ -6,18 +6,32 @@ noise, V-DPM-style confidences 1 + exp(x). Prints the median wall time of >= 7 r
 the recovered S_a_b against the planted one.
 
     .venv/bin/python benchmarks/bench_register_pair.py [--size 518] [--overlap 4] [--runs 9] [--method static]
+        [--blas-threads 1|N|env]
+
+``--blas-threads N`` (default 1) sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS before numpy loads, as dask's nanny
+does for every pipeline worker (distributed.yaml ``pre-spawn-environ``); ``--blas-threads env`` keeps the
+environment. With multithreaded OpenBLAS on a 2-core machine shared with other processes, a worker thread
+busy-waits (~2^28 cycles) after each large BLAS call (the Umeyama moments in ``sim3.py``) and steals the free core
+from the single-threaded ufunc work: ~1.7x slower there; on an idle machine both settings time alike.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
-import numpy as np
-from scipy.spatial.transform import Rotation
+if __name__ == "__main__":  # must happen before numpy is imported
+    _n = sys.argv[sys.argv.index("--blas-threads") + 1] if "--blas-threads" in sys.argv else "1"
+    if _n != "env":
+        os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = _n
 
-from stages.geometry.overlap_registration import OverlapEvidence, RegistrationParams, register_pair
-from stages.geometry.sim3 import Sim3
+import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from stages.geometry.overlap_registration import OverlapEvidence, RegistrationParams, register_pair  # noqa: E402
+from stages.geometry.sim3 import Sim3  # noqa: E402
 
 
 def make_pair(size: int = 518, O: int = 4, seed: int = 0) -> tuple[OverlapEvidence, Sim3]:
@@ -64,10 +78,13 @@ def main() -> None:
     ap.add_argument("--overlap", type=int, default=4)
     ap.add_argument("--runs", type=int, default=9)
     ap.add_argument("--method", action="append", help="methods to time (default: all)")
+    ap.add_argument("--blas-threads", default="1", help="OPENBLAS_NUM_THREADS, or 'env' (default 1, as dask workers)")
     args = ap.parse_args()
     ev, S_true = make_pair(args.size, args.overlap)
     methods = args.method or ["static", "static-irls", "all-pixels", "all-pixels-irls", "base-window"]
-    print(f"{args.size}x{args.size}, overlap {args.overlap}, {args.runs} runs")
+    blas = os.environ.get("OPENBLAS_NUM_THREADS", "default")
+    print(f"{args.size}x{args.size}, overlap {args.overlap}, {max(args.runs, 7)} runs, {os.cpu_count()} CPUs, "
+          f"OPENBLAS_NUM_THREADS={blas}")
     for m in methods:
         p = RegistrationParams(method=m)
         register_pair(ev, p)  # warm-up

@@ -55,6 +55,14 @@ of the final fit (the subsample actually used; for level 2 all own-time overlap 
 base-window estimate (before) and the returned ``S_a_b`` (after), divided by chunk a's median overlap depth.
 ``inlier_ratio`` is the share of those points whose after-residual is below ``inlier_threshold_rel`` x that depth.
 
+Defaults: ``gamma_c = 0.25`` drops tracks whose excess confidence is under a quarter of the typical one (log-
+confidence > 1.4 below the median: occlusion boundaries and flagged foreground in the oracle model, ~0.3 % of
+ordinary pixels under its jitter); ``gamma_stat = 0.02`` sits ~2x above the static jitter of same-point maps
+(oracle: 0.2 % per time, max over 6 pairs ~1 %) and below the displacement of a walking person over 4 frames at
+30 fps (~3 % of depth); ``min_anchors = 200`` / ``min_spread = 4`` of 16 cells reject a corner patch;
+``irls_delta_rel = 0.1`` and 5 iterations are VGGT-Long's (its units are ~ the mean depth); ``max_points = 1e5``
+keeps the statistical error of a fit far below the predictor's (~1e-4 relative) at ~5 ms per Umeyama.
+
 Speed: the rigidity test is exact but cheap: per (chunk, tau) it computes the radius ``r = max_t ||P(t) - P(tau)||``
 (|Omega| - 1 differences); ``r >= g`` proves motion, ``2 r < g`` proves rigidity (triangle inequality) and only the
 rare pixels in between get the full pairwise diameter. Fits use at most ``max_points`` correspondences, picked
@@ -94,7 +102,7 @@ class RegistrationParams(StageParams):
     method: Method = "static"
     """base-window (camera pose chain), all-pixels (unweighted Umeyama, baseline b), all-pixels-irls (VGGT-Long,
     baseline c), static (eq. 1-2 weighted Umeyama on static anchors), static-irls (static + robust IRLS)."""
-    gamma_c: float = Field(0.25, ge=0.0, le=1.0)
+    gamma_c: float = Field(0.25, ge=0.0, le=10.0)
     """Confidence gate: a (tau, u) track passes when its mean excess confidence over the overlap, mean_t c - 1, is at
     least gamma_c x the overlap's median excess (in both chunks). Scale-free; 0 disables the gate."""
     gamma_stat: float = Field(0.02, gt=0.0)
@@ -407,9 +415,8 @@ def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegist
     if not S_bw.is_finite():  # cannot happen for finite rigid poses; never return NaN anyway
         S_bw = Sim3(s_depth, np.eye(3), np.zeros(3))
 
-    empty = np.zeros((O, H, W), bool)
     n_anchors = n_supports = 0
-    anchors = supports = empty
+    anchors, supports = np.zeros((O, H, W), bool), np.zeros((O, H, W), bool)
     all_idx = np.arange(O * N)
 
     def all_pixel_pairs() -> tuple[np.ndarray, np.ndarray]:

@@ -29,10 +29,13 @@ s_k..e_k (u_tau = (tau - s_k) / (S - 1) in [0, 1] is the position inside the chu
 
 Static points seen from frame tau are the same physical point at every target time, so P_tau(t) = P_tau(tau)
 up to a small temporal jitter (``temporal_jitter``); dynamic points follow the ground-truth motion.
-All randomness derives from (``seed``, chunk index): re-running a chunk reproduces it exactly.
+All randomness derives from (``seed``, chunk index, the log): re-running a chunk reproduces it exactly, and
+different logs get different error realisations.
 """
 
 from __future__ import annotations
+
+import hashlib
 
 import cv2
 import numpy as np
@@ -134,7 +137,9 @@ class OraclePredictor:
 
             raise InputError(f"{chunk.source_path}: ground truth has {len(gt)} frames in chunk {chunk.chunk}'s "
                              f"time range, images have {len(chunk.frames)}; the oracle needs /gt/ for every frame")
-        rng = np.random.default_rng([p.seed, chunk.chunk])
+        # Errors differ between logs (keyed by the chunk's first ground-truth pose), are reproducible per chunk.
+        log_key = int.from_bytes(hashlib.sha256(gt[0].T_world_cam.tobytes()).digest()[:8], "little")
+        rng = np.random.default_rng([p.seed, chunk.chunk, log_key])
         S = len(gt)
         H, W = gt[0].depth_m.shape
         pos = {int(f): j for j, f in enumerate(chunk.frames)}
