@@ -68,6 +68,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-format", choices=["jpeg", "png"], default="jpeg")
     p.add_argument("--no-depth", action="store_true", help="omit the sensor depth topic (a monocular log)")
 
+    p = sub.add_parser("bench", help="benchmarks (see docs/benchmarks.md)")
+    bsub = p.add_subparsers(dest="bench_command", required=True)
+    reg = bsub.add_parser("registration", help="register.method variants (a)-(e) on kubric/odyssey/driving")
+    reg.add_argument("--out", required=True, metavar="DIR")
+    reg.add_argument("--frames", type=int, default=300)
+    reg.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    reg.add_argument("--width", type=int, default=128)
+    reg.add_argument("--height", type=int, default=96)
+    reg.add_argument("--scenes", nargs="+", default=["kubric", "odyssey", "driving"])
+
     p = sub.add_parser("config", help="configuration")
     csub = p.add_subparsers(dest="config_command", required=True)
     show = csub.add_parser("show", help="print every stage's params with values and descriptions")
@@ -116,7 +126,7 @@ def cmd_run(args) -> int:
     rs = local.setup(args.input, args.out, args.config, overrides)
     summary = local.run(rs, Runtime(device=args.device, progress=args.progress))
     print(f"outputs in {rs.store.root} (open fuse/video/world.mcap in Foxglove with "
-          "workflows/layouts/world.json); peak RSS {summary['peak_rss_mb']:.0f} MB")
+          f"workflows/layouts/world.json); peak RSS {summary['peak_rss_mb']:.0f} MB")
     if args.summary_json:
         from pipeline.atomic import write_text_atomic
 
@@ -198,6 +208,14 @@ def cmd_config(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    from workflows.bench_registration import run_benchmark
+
+    run_benchmark(Path(args.out), args.frames, args.seeds, args.width, args.height, args.scenes)
+    print(f"wrote {Path(args.out) / 'registration.md'} and registration.png")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from workflows.demo import run_demo
 
@@ -206,4 +224,4 @@ def cmd_demo(args) -> int:
 
 
 COMMANDS = {"run": cmd_run, "status": cmd_status, "export": cmd_export, "eval": cmd_eval, "synth": cmd_synth,
-            "config": cmd_config, "demo": cmd_demo}
+            "config": cmd_config, "demo": cmd_demo, "bench": cmd_bench}

@@ -23,6 +23,9 @@ PRED_CLOUD = "/longdpm/predict/cloud"              # foxglove.PointCloud preview
 PRED_CAMERA = "/longdpm/predict/T_chunk_cam"       # foxglove.FrameTransform chunk -> camera
 PRED_CALIBRATION = "/longdpm/predict/calibration"  # foxglove.CameraCalibration (predicted intrinsics)
 
+REGISTER_OVERLAP_CLOUD = "/longdpm/register/overlap_cloud"  # foxglove.PointCloud: anchors green, supports red
+REGISTER_PAIR = "/longdpm/register/pair"           # json: the pair's Sim(3), fallback level and reason
+
 WORLD_POINTS = "/longdpm/world/points_xyz_world"   # longdpm.tensor float32 (H, W, 3) per frame at its own time
 WORLD_CONFIDENCE = "/longdpm/world/confidence"     # longdpm.tensor float32 (H, W)
 WORLD_CLOUD = "/longdpm/world/cloud"               # foxglove.PointCloud, decimated, frame world

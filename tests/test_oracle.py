@@ -6,7 +6,7 @@ import pytest
 from stages.predictors.oracle import OracleParams
 from workflows.oracle_report import oracle_error_stats
 
-EXACT = OracleParams(pose_rot_deg=0, pose_trans_rel=0, iid_std=0, field_std=0, scale_drift=0, boundary_std=0,
+EXACT = OracleParams(pose_rot_deg=0, pose_trans_rel=0, camera_rot_deg=0, camera_trans_rel=0, iid_std=0, field_std=0, scale_drift=0, boundary_std=0,
                      dynamic_std=0, dynamic_offset_rel=0, dynamic_rot_deg=0, temporal_jitter=0, focal_error=0)
 
 

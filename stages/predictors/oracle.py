@@ -6,9 +6,12 @@ s_k..e_k (u_tau = (tau - s_k) / (S - 1) in [0, 1] is the position inside the chu
 
 1. Frame and scale. Points are expressed in the chunk's first camera and multiplied by a random chunk scale
    sigma_k (log-uniform in ``scale_range``): chunks only agree up to Sim(3).
-2. Camera pose error E_tau, a rigid random walk that starts at the identity at s_k and grows with tau
-   (``pose_rot_deg``, ``pose_trans_rel`` per frame step). It moves source frame tau's whole point map with the
-   predicted camera, as a real predictor's geometry and pose are coupled.
+2. Geometry drift E_tau, a rigid random walk that starts at the identity at s_k and grows with tau
+   (``pose_rot_deg``, ``pose_trans_rel`` per frame step). It moves source frame tau's whole point map and its
+   predicted camera together. On top, the predicted camera alone gets an independent per-frame error
+   (``camera_rot_deg``, ``camera_trans_rel``; none on the chunk's first camera, which defines the chunk frame):
+   a camera head is a separate estimate that is not exactly consistent with the dense point maps (VGGT-style
+   models predict both; their point maps are the denser, better-constrained output).
 3. Depth error along each camera ray, relative to depth: a spatially smooth random field (``field_std``,
    correlation length ~ image width / ``field_cells``) that evolves with AR(1) coefficient ``field_rho`` from
    frame to frame (correlated in space and time), plus i.i.d. noise (``iid_std``), plus a chunk scale drift
@@ -54,6 +57,10 @@ class OracleParams(StageParams):
     """Camera rotation error added per frame step inside a chunk (random walk), degrees."""
     pose_trans_rel: float = Field(0.0015, ge=0)
     """Camera translation error per frame step, relative to the chunk's median depth."""
+    camera_rot_deg: float = Field(0.3, ge=0)
+    """Independent per-frame rotation error of the predicted camera (not of its point map), degrees."""
+    camera_trans_rel: float = Field(0.004, ge=0)
+    """Independent per-frame translation error of the predicted camera, relative to the median depth."""
     iid_std: float = Field(0.005, ge=0)
     """Independent per-pixel depth noise, relative to depth."""
     field_std: float = Field(0.01, ge=0)
@@ -222,7 +229,13 @@ class OraclePredictor:
             x = -p.conf_gain * np.log(np.maximum(expected, 1e-6) / ref) + rng.normal(0.0, p.conf_jitter, expected.shape)
             confidence[(i, t)] = (1.0 + np.exp(np.clip(x, -20, 20))).astype(np.float32)
 
-        T_pred = np.einsum("sij,sjk->sik", E, T_chunk_cam)
+        E_cam = E.copy()
+        for j in range(1, S):
+            jitter = np.eye(4)
+            jitter[:3, :3] = _small_rotation(rng, np.deg2rad(p.camera_rot_deg))
+            jitter[:3, 3] = rng.normal(0.0, p.camera_trans_rel * median_depth, 3)
+            E_cam[j] = jitter @ E[j]
+        T_pred = np.einsum("sij,sjk->sik", E_cam, T_chunk_cam)
         T_pred[:, :3, 3] *= sigma
         K = np.stack([g.K for g in gt]).astype(np.float64)
         f_err = 1.0 + rng.normal(0.0, p.focal_error)
