@@ -68,6 +68,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-format", choices=["jpeg", "png"], default="jpeg")
     p.add_argument("--no-depth", action="store_true", help="omit the sensor depth topic (a monocular log)")
 
+    p = sub.add_parser("import", help="convert a dataset folder or video into an MCAP log")
+    isub = p.add_subparsers(dest="importer", required=True)
+    for name, src_help in (("tum", "TUM RGB-D folder (rgb.txt, depth.txt, groundtruth.txt)"),
+                           ("sevenscenes", "7-Scenes folder (frame-XXXXXX.color.jpg/.depth.png/.pose.txt)"),
+                           ("frames", "image folder or video file (monocular)")):
+        ip = isub.add_parser(name, help=src_help)
+        ip.add_argument("src", help=src_help)
+        ip.add_argument("out", help="output .mcap")
+        ip.add_argument("--max-frames", type=int)
+        for k in ("fx", "fy", "cx", "cy"):
+            ip.add_argument(f"--{k}", type=float, help="intrinsics override (pixels)")
+        if name == "frames":
+            ip.add_argument("--fps", type=float, help="frame rate (default: the video's, or 30 for a folder)")
+
     p = sub.add_parser("bench", help="benchmarks (see docs/benchmarks.md)")
     bsub = p.add_subparsers(dest="bench_command", required=True)
     reg = bsub.add_parser("registration", help="register.method variants (a)-(e) on kubric/odyssey/driving")
@@ -90,12 +104,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # One BLAS thread: the stages' large matrix products are memory-bound, and OpenBLAS's spinning helper
+    # threads steal the other core from the next unit (as Dask's nanny does; override by setting it).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     args = build_parser().parse_args(argv)
     try:
         return int(COMMANDS[args.command](args) or 0)
     except LongdpmError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # output piped into `head` and closed: not an error
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print("interrupted: committed units are kept; rerun the same command to resume", file=sys.stderr)
         return 130
@@ -208,6 +228,21 @@ def cmd_config(args) -> int:
     return 0
 
 
+def cmd_import(args) -> int:
+    from stages.io import importers
+
+    kw = dict(max_frames=args.max_frames, fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy)
+    if args.importer == "frames":
+        kw["fps"] = args.fps
+    fn = {"tum": importers.import_tum, "sevenscenes": importers.import_sevenscenes,
+          "frames": importers.import_frames}[args.importer]
+    info = fn(args.src, args.out, **kw)
+    extras = ", ".join(k for k in ("with_depth", "with_gt") if info.get(k))
+    print(f"wrote {args.out}: {info['frames']} frames {info['width']}x{info['height']}"
+          f"{' (' + extras + ')' if extras else ''}" + "".join(f"; {n}" for n in info.get("notes") or []))
+    return 0
+
+
 def cmd_bench(args) -> int:
     from workflows.bench_registration import run_benchmark
 
@@ -224,4 +259,5 @@ def cmd_demo(args) -> int:
 
 
 COMMANDS = {"run": cmd_run, "status": cmd_status, "export": cmd_export, "eval": cmd_eval, "synth": cmd_synth,
-            "config": cmd_config, "demo": cmd_demo, "bench": cmd_bench}
+            "config": cmd_config, "demo": cmd_demo, "bench": cmd_bench,
+            "import": cmd_import}

@@ -28,6 +28,18 @@ class PredictParams(StageParams):
         return {"predictor": self.predictor, self.predictor: d[self.predictor], "preview_points": self.preview_points}
 
 
+def predictor_requirements(params: PredictParams, source) -> str | None:
+    """Why the selected predictor cannot run on ``source`` (a SourceSpec), or None."""
+    if params.predictor == "oracle":
+        from stages.io.ground_truth import has_ground_truth
+
+        if not has_ground_truth(source.path):
+            return (f"the oracle predictor simulates a predictor from ground truth, and {source.path} has none "
+                    "(/gt/ topics); for real RGB-D logs use --predictor rgbd-flow, for monocular logs a model "
+                    "with local weights (--predictor torch or vdpm)")
+    return None
+
+
 def make_predictor(params: PredictParams):
     if params.predictor == "oracle":
         from stages.predictors.oracle import OraclePredictor

@@ -133,10 +133,14 @@ def test_world_mcap_opens_and_carries_provenance(kubric_run):
     (["run", "{log}", "--out", "{tmp}/r", "--set", "register.nope=1"], "unknown param register.nope"),
     (["run", "{log}", "--out", "{tmp}/r", "--image-topic", "/nope"], "/nope"),
     (["status", "{tmp}/never"], "not a longdpm run directory"),
+    (["run", "{tmp}/truncated.mcap", "--out", "{tmp}/r"], "truncated"),
+    (["run", "{log}", "--out", "{tmp}/r", "--predictor", "nope"], "predict.predictor"),
 ])
 def test_user_errors_are_one_line_exit_1(args, needle, tiny_logs, tmp_path, capsys):
     (tmp_path / "notmcap.mcap").write_text("hello")
     log = tiny_logs("kubric")
+    data = log.read_bytes()
+    (tmp_path / "truncated.mcap").write_bytes(data[: len(data) // 2])
     argv = [a.format(tmp=tmp_path, log=log) for a in args]
     assert main(argv) == 1
     err = capsys.readouterr().err.strip()
@@ -149,3 +153,24 @@ def test_config_show_lists_every_param(capsys):
     cfg = json.loads(capsys.readouterr().out)
     assert cfg["chunk"]["length"]["value"] == 16 and cfg["chunk"]["overlap"]["value"] == 4
     assert all(d["description"] for section in cfg.values() for d in section.values())
+
+
+def test_nan_prediction_is_one_line_and_commits_nothing(tiny_logs, tmp_path, monkeypatch, capsys):
+    original = OraclePredictor.predict
+
+    def diverged(predictor, chunk, pairs):
+        pred = original(predictor, chunk, pairs)
+        if chunk.chunk == 1:
+            key = pairs[0]
+            pred.points[key] = pred.points[key].copy()
+            pred.points[key][3, 5] = np.nan
+        return pred
+
+    monkeypatch.setattr(OraclePredictor, "predict", diverged)
+    run_dir = tmp_path / "r"
+    assert main(["run", str(tiny_logs("kubric")), "--out", str(run_dir)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "NaN" in err and "chunk 1" in err and "\n" not in err
+    assert (run_dir / "predict" / "chunk-00000" / "manifest.json").exists()
+    assert not (run_dir / "predict" / "chunk-00001").exists()
+    assert not (run_dir / "fuse").exists()

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from pipeline import config as config_mod
-from pipeline.errors import InputError
+from pipeline.errors import ConfigError, InputError
 from pipeline.fingerprint import file_sha256
 from pipeline.params import Runtime, SourceParams, StageParams
 from pipeline.plan import PlannedUnit, plan_stage
@@ -45,7 +45,17 @@ def setup(source_path: str | Path, run_dir: str | Path, config_file: str | None 
           overrides: list[str] | None = None) -> RunSetup:
     params = config_mod.resolve(sections(), config_file, overrides)
     source = resolve_source(source_path, params["source"])
+    check_predictor_inputs(params["predict"], source)
     return RunSetup(RunStore(run_dir), source, params)
+
+
+def check_predictor_inputs(predict: StageParams, source: SourceSpec) -> None:
+    """Refuse before any work when the chosen predictor cannot run on this log."""
+    from stages.predict import predictor_requirements
+
+    problem = predictor_requirements(predict, source)
+    if problem:
+        raise ConfigError(problem)
 
 
 def setup_from_run_dir(run_dir: str | Path) -> RunSetup:

@@ -54,9 +54,9 @@ class OracleParams(StageParams):
     scale_range: tuple[float, float] = (0.5, 2.0)
     """Range of the random per-chunk scale (log-uniform): chunks agree only up to Sim(3)."""
     pose_rot_deg: float = Field(0.1, ge=0)
-    """Camera rotation error added per frame step inside a chunk (random walk), degrees."""
+    """Rotation drift of a frame's point map and camera, added per frame step in a chunk (random walk), deg."""
     pose_trans_rel: float = Field(0.0015, ge=0)
-    """Camera translation error per frame step, relative to the chunk's median depth."""
+    """Translation drift of a frame's point map and camera per frame step, relative to the median depth."""
     camera_rot_deg: float = Field(0.3, ge=0)
     """Independent per-frame rotation error of the predicted camera (not of its point map), degrees."""
     camera_trans_rel: float = Field(0.004, ge=0)

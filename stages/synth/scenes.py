@@ -333,18 +333,151 @@ def _kubric(frames: int, seed: int, width: int, height: int) -> Scene:
 
 
 # ---------------------------------------------------------------------------------------------------- odyssey
-def _add_walker(b: _Builder, rng: np.random.Generator, t: np.ndarray, name: str, ring: tuple[float, float],
-                direction: float) -> None:
-    """An articulated walker on an elliptical ring: torso, head, two arms, two legs; each part its own object."""
-    s = rng.uniform(0.9, 1.08)
-    speed = rng.uniform(0.8, 1.3)
-    phi = rng.uniform(0, 2 * np.pi) + direction * speed * t / (0.5 * (ring[0] + ring[1]))
-    pos = np.stack([ring[0] * np.cos(phi), ring[1] * np.sin(phi), np.zeros_like(t)], -1)
-    tangent = direction * np.stack([-ring[0] * np.sin(phi), ring[1] * np.cos(phi)], -1)
-    R_b = rot_z(np.arctan2(tangent[:, 1], tangent[:, 0]))
-    gait = 2 * np.pi * speed / (1.3 * s) * t + rng.uniform(0, 2 * np.pi)
-    swing = 0.5 * np.sin(gait)
-    bob = 0.025 * (1 - np.cos(2 * gait))
+_ODY_WALK = np.array([3.1, 2.45])  # walking agents keep inside this ellipse (inside the camera loop) ...
+_ODY_HUB = 1.3                     # ... and outside this disc around the pillar, the hopping blob and the fly
+_ODY_CAM_CLEAR = 0.9               # soft clearance (m) agents keep from the camera, on top of their own radius
+
+
+def _ody_clamp(p: np.ndarray, margin: float) -> np.ndarray:
+    """Project (2,) ``p`` into the walkable annulus, ``margin`` metres inside its borders."""
+    rho = np.linalg.norm(p / (_ODY_WALK - margin))
+    p = p / max(rho, 1.0)
+    r = np.linalg.norm(p)
+    return p * (_ODY_HUB + margin) / max(r, 1e-6) if r < _ODY_HUB + margin else p
+
+
+def _ody_goal(rng: np.random.Generator, cam_xy: np.ndarray, fwd_xy: np.ndarray, front: bool,
+              margin: float) -> np.ndarray:
+    """A walking goal ``margin`` inside the walkable annulus: anywhere or, if ``front``, in front of the camera."""
+    if front:
+        side = np.array([-fwd_xy[1], fwd_xy[0]])
+        ahead = rng.uniform(1.4, 3.2)
+        p = cam_xy + ahead * (fwd_xy + side * rng.uniform(-0.55, 0.55))
+    else:
+        a = rng.uniform(0, 2 * np.pi)
+        p = np.sqrt(rng.uniform(0.3, 1.0)) * _ODY_WALK * np.array([np.cos(a), np.sin(a)])
+    return _ody_clamp(p, margin)
+
+
+def _crowd(rng: np.random.Generator, t: np.ndarray, cam_xy: np.ndarray, cam_fwd: np.ndarray, radius: np.ndarray,
+           v_pref: np.ndarray, pause_p: np.ndarray, front_p: float,
+           substeps: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Walk n disc agents on the floor, goal to goal, with pauses, avoiding each other, the hub and the camera.
+
+    Each agent heads for a goal (in front of the camera with probability ``front_p``, else anywhere walkable) at
+    its preferred speed ``v_pref``, may pause on arrival (probability ``pause_p``, 0.6-3 s, turning towards its
+    next goal), and is pushed off the other agents, the hub, the camera (``cam_xy`` (F, 2) with view direction
+    ``cam_fwd`` (F, 2)) and the walkable ellipse's border by exponential social forces. Returns per-frame
+    positions (F, n, 2), headings (F, n) and speeds (F, n).
+    """
+    F, n = len(t), len(radius)
+    dt = float(t[1] - t[0])
+    h = dt / substeps
+    goal_rng = np.random.default_rng(rng.integers(2**63))
+    pos = np.zeros((n, 2))
+    for i in range(n):  # rejection-sample separated starts away from the camera
+        for _ in range(200):
+            pos[i] = _ody_goal(rng, cam_xy[0], cam_fwd[0], False, radius[i] + 0.3)
+            if (np.linalg.norm(pos[i] - cam_xy[0]) > 2.0 + radius[i]
+                    and all(np.linalg.norm(pos[i] - pos[j]) > radius[i] + radius[j] + 0.3 for j in range(i))):
+                break
+    heading = rng.uniform(-np.pi, np.pi, n)
+    lead = max(1, int(round(1.0 / dt)))  # aim front goals at where the camera will look in ~1 s
+
+    def new_goal(i: int, f: int) -> np.ndarray:
+        g = min(f + lead, F - 1)
+        return _ody_goal(goal_rng, cam_xy[g], cam_fwd[g], goal_rng.uniform() < front_p, radius[i] + 0.3)
+
+    goal = np.stack([new_goal(i, 0) for i in range(n)])
+    deadline = np.linalg.norm(goal - pos, axis=1) / v_pref * 2.0 + 3.0
+    pause_until = np.zeros(n)
+    vel = np.zeros((n, 2))
+    v_max = np.maximum(1.5 * v_pref, 1.4)
+    # camera position 0.3 s ahead at every substep (agents anticipate it a little)
+    t_sub = (t[:, None] + h * np.arange(substeps)[None]).ravel() + 0.3
+    cam_sub = np.stack([np.interp(t_sub, t, cam_xy[:, 0]), np.interp(t_sub, t, cam_xy[:, 1])], -1)
+    out_pos, out_head, out_speed = np.empty((F, n, 2)), np.empty((F, n)), np.empty((F, n))
+    eye = np.eye(n, dtype=bool)
+    for step in range(F * substeps):
+        f, now = step // substeps, float(t_sub[step] - 0.3)
+        if step % substeps == 0:
+            out_pos[f], out_head[f], out_speed[f] = pos, heading, np.linalg.norm(vel, axis=1)
+        to_goal = goal - pos
+        dist = np.linalg.norm(to_goal, axis=1)
+        for i in np.flatnonzero((dist < 0.4) | (now > deadline)):
+            if dist[i] < 0.4 and goal_rng.uniform() < pause_p[i]:
+                pause_until[i] = now + goal_rng.uniform(0.6, 3.0)
+            goal[i] = new_goal(i, f)
+            deadline[i] = max(now, pause_until[i]) + np.linalg.norm(goal[i] - pos[i]) / v_pref[i] * 2.0 + 3.0
+        to_goal = goal - pos
+        dist = np.maximum(np.linalg.norm(to_goal, axis=1), 1e-9)
+        walking = now >= pause_until
+        v_des = np.where(walking[:, None], to_goal / dist[:, None] * np.minimum(v_pref, 1.5 * dist)[:, None], 0.0)
+        acc = (v_des - vel) / 0.45
+        # other agents
+        diff = pos[:, None, :] - pos[None, :, :]
+        dd = np.where(eye, np.inf, np.linalg.norm(diff, axis=2))
+        gap = dd - radius[:, None] - radius[None, :]
+        mag = np.minimum(5.0 * np.exp(-gap / 0.12), 40.0)
+        push = np.sum((mag / np.maximum(dd, 1e-9))[..., None] * diff, axis=1)
+        acc += push + 0.6 * np.stack([-push[:, 1], push[:, 0]], -1)  # and sidestep (to the left), so they pass
+        # hub: radial push plus a tangential one towards the goal's side, so agents walk around it
+        r = np.maximum(np.linalg.norm(pos, axis=1), 1e-9)
+        nrm = pos / r[:, None]
+        tang = np.stack([-nrm[:, 1], nrm[:, 0]], -1) * np.sign(pos[:, 0] * to_goal[:, 1] - pos[:, 1] * to_goal[:, 0]
+                                                               + 1e-12)[:, None]
+        mag = np.minimum(6.0 * np.exp(-(r - _ODY_HUB - radius) / 0.1), 40.0)
+        acc += mag[:, None] * (nrm + 0.7 * tang)
+        # camera
+        dc = pos - cam_sub[step]
+        dcn = np.maximum(np.linalg.norm(dc, axis=1), 1e-9)
+        mag = np.minimum(8.0 * np.exp(-(dcn - _ODY_CAM_CLEAR - radius) / 0.2), 40.0)
+        acc += (mag / dcn)[:, None] * dc
+        # walkable ellipse border
+        rho = np.linalg.norm(pos / _ODY_WALK, axis=1)
+        grad = pos / _ODY_WALK**2
+        grad /= np.maximum(np.linalg.norm(grad, axis=1), 1e-9)[:, None]
+        mag = np.minimum(6.0 * np.exp(-((1.0 - rho) * _ODY_WALK.min() - radius) / 0.1), 40.0)
+        acc -= mag[:, None] * grad
+        vel += acc * h
+        speed = np.linalg.norm(vel, axis=1)
+        vel *= (np.minimum(speed, v_max) / np.maximum(speed, 1e-9))[:, None]
+        before = pos
+        pos = pos + vel * h
+        # hard limits: no overlaps, bodies inside the ellipse and off the hub, never closer than 0.9 m to the camera
+        diff = pos[:, None, :] - pos[None, :, :]
+        dd = np.where(eye, np.inf, np.linalg.norm(diff, axis=2))
+        over = np.maximum(radius[:, None] + radius[None, :] - dd, 0.0)
+        pos = pos + np.sum((0.5 * over / np.maximum(dd, 1e-9))[..., None] * diff, axis=1)
+        rho = np.linalg.norm(pos / (_ODY_WALK - radius[:, None]), axis=1)
+        pos /= np.maximum(rho, 1.0)[:, None]
+        r = np.maximum(np.linalg.norm(pos, axis=1), 1e-9)
+        pos *= np.maximum(1.0, (_ODY_HUB + radius) / r)[:, None]
+        dc = pos - cam_sub[step]
+        dcn = np.maximum(np.linalg.norm(dc, axis=1), 1e-9)
+        pos = cam_sub[step] + dc * np.maximum(1.0, (0.9 + radius) / dcn)[:, None]
+        vel = (pos - before) / h
+        # heading follows the walking direction (or turns towards the goal while standing), at most 3.5 rad/s
+        speed = np.linalg.norm(vel, axis=1)
+        want = np.where(speed > 0.15, np.arctan2(vel[:, 1], vel[:, 0]), np.arctan2(to_goal[:, 1], to_goal[:, 0]))
+        turn = np.mod(want - heading + np.pi, 2 * np.pi) - np.pi
+        heading = heading + np.clip(turn, -3.5 * h, 3.5 * h)
+    return out_pos, out_head, out_speed
+
+
+def _add_walker(b: _Builder, rng: np.random.Generator, t: np.ndarray, name: str, s: float, xy: np.ndarray,
+                heading: np.ndarray, speed: np.ndarray) -> None:
+    """An articulated walker of size ``s`` following ``xy`` (F, 2) facing ``heading`` (F,) at ``speed`` (F,):
+    torso, head, two arms, two legs, each part its own object. Gait phase advances with the distance walked and
+    the limbs' swing grows with speed, so a standing walker's limbs hang still."""
+    dt = float(t[1] - t[0])
+    pos = np.concatenate([xy, np.zeros((len(t), 1))], axis=1)
+    R_b = rot_z(heading)
+    walked = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * dt)])
+    gait = 2 * np.pi * walked / (1.35 * s) + rng.uniform(0, 2 * np.pi)
+    amp = 0.55 * np.clip(speed / (1.1 * s), 0.0, 1.15)
+    swing = amp * np.sin(gait)
+    bob = 0.05 * amp * (1 - np.cos(2 * gait))
 
     def body_point(offset):  # (F, 3) body-frame offsets -> world
         return pos + np.einsum("fij,fj->fi", R_b, offset)
@@ -377,6 +510,18 @@ def _odyssey(frames: int, seed: int, width: int, height: int) -> Scene:
     t = _times("odyssey", frames)
     zeros, ones = np.zeros_like(t), np.ones_like(t)
     b = _Builder(frames)
+
+    # camera: long loop around the room, looking towards a wandering point near the centre
+    ph = rng.uniform(0, 2 * np.pi, 6)
+    phi = ph[0] + rng.choice([-1, 1]) * 2 * np.pi / rng.uniform(28, 40) * t
+    eye = np.stack([4.0 * np.cos(phi) + 0.25 * np.sin(0.7 * t + ph[1]), 3.2 * np.sin(phi) + 0.25 * np.cos(0.5 * t),
+                    1.45 + 0.25 * np.sin(0.3 * t + ph[2])], -1)
+    target = np.stack([1.3 * np.sin(0.21 * t + ph[3]), 1.1 * np.sin(0.17 * t + ph[4]),
+                       1.0 + 0.3 * np.sin(0.13 * t + ph[5])], -1)
+    fwd = target[:, :2] - eye[:, :2]
+    fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
+    K = intrinsics(width, height, rng.uniform(62, 70))
+
     room_half = np.array([6.0, 5.0, 1.55])
     b.add("room", "room", _texture(rng, "noise", room_half, 1.2, _random_colors(rng, s=(0.1, 0.35))),
           affine(np.eye(3), [0, 0, 1.45], room_half))
@@ -403,9 +548,25 @@ def _odyssey(frames: int, seed: int, width: int, height: int) -> Scene:
               affine(rot_z(rng.uniform(-0.15, 0.15)), centre, half))
     cabinet_top = np.array([4.9 * sx, 3.9 * sy, 0.9])
 
-    # articulated walkers on two rings, opposite directions
-    _add_walker(b, rng, t, "walker_a", (2.0, 1.65), 1.0)
-    _add_walker(b, rng, t, "walker_b", (2.8, 2.3), -1.0)
+    # a crowd walking inside the camera loop: articulated walkers (one slow stroller, one runner, the rest at
+    # walking pace; some children) and deforming crawlers, stopping and going, crossing in front of the camera
+    n_walk, n_crawl = int(rng.integers(6, 9)), 2
+    size = np.where(rng.uniform(size=n_walk) < 0.2, rng.uniform(0.65, 0.8, n_walk), rng.uniform(0.9, 1.08, n_walk))
+    v_walk = rng.uniform(0.85, 1.35, n_walk)
+    v_walk[0], v_walk[1] = rng.uniform(0.3, 0.5), rng.uniform(1.8, 2.3)
+    crawl_len = rng.uniform(0.32, 0.42, n_crawl)
+    radius = np.concatenate([0.32 * size, 1.2 * crawl_len])
+    v_pref = np.concatenate([v_walk, rng.uniform(0.15, 0.4, n_crawl)])
+    pause_p = np.concatenate([rng.uniform(0.3, 0.8, n_walk), rng.uniform(0.5, 0.9, n_crawl)])
+    xy, heading, speed = _crowd(rng, t, eye[:, :2], fwd, radius, v_pref, pause_p, front_p=0.5)
+    for i in range(n_walk):
+        _add_walker(b, rng, t, f"walker_{chr(ord('a') + i)}", float(size[i]), xy[:, i], heading[:, i], speed[:, i])
+    for j in range(n_crawl):  # peristaltic squash and stretch along the heading, volume preserving
+        i, r = n_walk + j, crawl_len[j]
+        k = 1.0 + 0.25 * np.sin(rng.uniform(2.0, 4.0) * t + rng.uniform(0, 2 * np.pi))
+        half = r * np.stack([k, 0.75 / np.sqrt(k), 0.55 / np.sqrt(k)], -1)
+        centre = np.concatenate([xy[:, i], half[:, 2:]], axis=1)
+        b.add(f"crawler_{j}", "ellipsoid", _texture(rng, "noise", r, 6.0), affine(rot_z(heading[:, i]), centre, half))
 
     # deforming blob hopping around the pillar: volume-preserving squash and stretch
     r = rng.uniform(0.24, 0.3)
@@ -413,7 +574,7 @@ def _odyssey(frames: int, seed: int, width: int, height: int) -> Scene:
     hop = np.pi * rng.uniform(1.2, 1.8) * t
     k = 1.0 + 0.3 * np.cos(2 * hop)
     half = np.stack([r / np.sqrt(k), r / np.sqrt(k), r * k], -1)
-    centre = np.stack([1.05 * np.cos(psi), 1.05 * np.sin(psi), r * k + 0.45 * np.abs(np.sin(hop))], -1)
+    centre = np.stack([1.0 * np.cos(psi), 1.0 * np.sin(psi), r * k + 0.45 * np.abs(np.sin(hop))], -1)
     b.add("blob", "ellipsoid", _texture(rng, "noise", r, 6.0), affine(rot_z(psi), centre, half))
 
     # fast fly orbiting the pillar: repeatedly hidden behind it
@@ -421,6 +582,18 @@ def _odyssey(frames: int, seed: int, width: int, height: int) -> Scene:
     psi = rng.uniform(0, 2 * np.pi) + rng.choice([-1, 1]) * 2 * np.pi / rng.uniform(0.8, 1.1) * t
     centre = np.stack([0.9 * np.cos(psi), 0.9 * np.sin(psi), 1.9 + 0.15 * np.sin(3.1 * t)], -1)
     b.add("fly", "ellipsoid", _texture(rng, "checker", r, 12.0), affine(rot_z(3 * psi), centre, [r, r, r]))
+
+    # two balloons drifting slowly above the heads on one circle (opposite sides), breathing
+    rad, z0 = rng.uniform(1.4, 1.8), rng.uniform(2.4, 2.55)
+    psi = rng.uniform(0, 2 * np.pi) + rng.choice([-1, 1]) * rng.uniform(0.04, 0.1) * t
+    for j in range(2):
+        r = rng.uniform(0.2, 0.26)
+        om = rng.uniform(1.0, 2.0)
+        half = r * np.stack([1 + 0.15 * np.sin(om * t), 1 + 0.15 * np.sin(om * t + 2.1),
+                             1 + 0.2 * np.sin(om * t + 4.2)], -1)
+        a = psi + np.pi * j
+        centre = np.stack([rad * np.cos(a), rad * np.sin(a), z0 + 0.06 * np.sin(0.7 * t + 3 * j)], -1)
+        b.add(f"balloon_{j}", "ellipsoid", _texture(rng, "noise", r, 5.0), affine(rot_z(0.3 * t + j), centre, half))
 
     # breathing jelly on the cabinet: anisotropic, time-varying scale, slow spin
     r = rng.uniform(0.18, 0.24)
@@ -443,14 +616,7 @@ def _odyssey(frames: int, seed: int, width: int, height: int) -> Scene:
     centre = np.stack([3.0 * np.sin(om * t + rng.uniform(0, 2 * np.pi)), -4.3 * ones, 0.3 * ones], -1)
     b.add("crate", "box", _texture(rng, "checker", half, 5.0), affine(rot_z(0.2 * np.sin(0.7 * t)), centre, half))
 
-    # camera: long loop around the room, looking towards a wandering point near the centre
-    ph = rng.uniform(0, 2 * np.pi, 6)
-    phi = ph[0] + rng.choice([-1, 1]) * 2 * np.pi / rng.uniform(28, 40) * t
-    eye = np.stack([4.0 * np.cos(phi) + 0.25 * np.sin(0.7 * t + ph[1]), 3.2 * np.sin(phi) + 0.25 * np.cos(0.5 * t),
-                    1.45 + 0.25 * np.sin(0.3 * t + ph[2])], -1)
-    target = np.stack([1.3 * np.sin(0.21 * t + ph[3]), 1.1 * np.sin(0.17 * t + ph[4]),
-                       1.0 + 0.3 * np.sin(0.13 * t + ph[5])], -1)
-    return b.build("odyssey", intrinsics(width, height, rng.uniform(62, 70)), width, height, look_at(eye, target))
+    return b.build("odyssey", K, width, height, look_at(eye, target))
 
 
 # ---------------------------------------------------------------------------------------------------- driving
