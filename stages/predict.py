@@ -12,40 +12,80 @@ from pipeline.stage import ArtifactSpec, Resources, Stage, StageContext
 from schemas.pairs import required_pairs
 from schemas.tables import column, read_table
 from stages.predictors.oracle import OracleParams
+from stages.predictors.rgbd_flow import RgbdFlowParams
+from stages.predictors.torch_model import TorchParams
+from stages.predictors.vdpm import VdpmParams
+
+PredictorName = Literal["oracle", "rgbd-flow", "torch", "vdpm"]
 
 
 class PredictParams(StageParams):
-    predictor: Literal["oracle"] = "oracle"
-    """Which local predictor runs on each chunk (pluggable by name)."""
+    predictor: PredictorName = "oracle"
+    """Local predictor run on each chunk: oracle (synthetic logs), rgbd-flow (RGB-D, no weights), torch, vdpm."""
     oracle: OracleParams = OracleParams()
     """Params of the simulated `oracle` predictor (used when predictor=oracle)."""
+    rgbd_flow: RgbdFlowParams = RgbdFlowParams()
+    """Params of the weights-free `rgbd-flow` predictor (used when predictor=rgbd-flow)."""
+    torch: TorchParams = TorchParams()
+    """Params of the generic PyTorch point-map model (used when predictor=torch)."""
+    vdpm: VdpmParams = VdpmParams()
+    """Params of the V-DPM adapter (used when predictor=vdpm)."""
     preview_points: int = 4000
     """Points per frame in the Foxglove preview cloud of pointmaps.mcap."""
 
+    @property
+    def selected(self) -> StageParams:
+        return getattr(self, self.predictor.replace("-", "_"))
+
     def hashed(self) -> dict[str, Any]:
-        # Only the selected predictor's params change results.
-        d = self.model_dump(mode="json")
-        return {"predictor": self.predictor, self.predictor: d[self.predictor], "preview_points": self.preview_points}
+        # Only the selected predictor's params change results (its hashed() may hash weights by content).
+        return {"predictor": self.predictor, self.predictor: self.selected.hashed(),
+                "preview_points": self.preview_points}
+
+
+_PREDICTORS: dict[str, Any] = {}
+
+
+def make_predictor(params: PredictParams, device: str = "cpu"):
+    """The predictor for these params, built once per process (model predictors load weights when built)."""
+    from pipeline.fingerprint import fingerprint
+
+    key = fingerprint([params.hashed(), device])
+    if key not in _PREDICTORS:
+        if params.predictor == "oracle":
+            from stages.predictors.oracle import OraclePredictor
+
+            _PREDICTORS[key] = OraclePredictor(params.oracle)
+        elif params.predictor == "rgbd-flow":
+            from stages.predictors.rgbd_flow import RgbdFlowPredictor
+
+            _PREDICTORS[key] = RgbdFlowPredictor(params.rgbd_flow)
+        elif params.predictor == "torch":
+            from stages.predictors.torch_model import TorchPredictor
+
+            _PREDICTORS[key] = TorchPredictor(params.torch, device)
+        else:
+            from stages.predictors.vdpm import VdpmPredictor
+
+            _PREDICTORS[key] = VdpmPredictor(params.vdpm, device)
+    return _PREDICTORS[key]
 
 
 def predictor_requirements(params: PredictParams, source) -> str | None:
     """Why the selected predictor cannot run on ``source`` (a SourceSpec), or None."""
     if params.predictor == "oracle":
-        from stages.io.ground_truth import has_ground_truth
+        from stages.io.ground_truth import has_scene_ground_truth
 
-        if not has_ground_truth(source.path):
-            return (f"the oracle predictor simulates a predictor from ground truth, and {source.path} has none "
-                    "(/gt/ topics); for real RGB-D logs use --predictor rgbd-flow, for monocular logs a model "
+        if not has_scene_ground_truth(source.path):
+            return (f"the oracle predictor simulates a predictor from per-pixel scene ground truth, which "
+                    f"{source.path} lacks (logs from `longdpm synth` have it); for real RGB-D logs use --predictor rgbd-flow, for monocular logs a model "
                     "with local weights (--predictor torch or vdpm)")
+    if params.predictor == "rgbd-flow" and source.depth_topic is None:
+        return (f"the rgbd-flow predictor needs depth, and {source.path} has no depth topic; pass --depth-topic, "
+                "or use a model with local weights for monocular logs (--predictor torch or vdpm)")
+    if params.predictor in ("torch", "vdpm"):
+        params.selected.hashed()  # raises a clear ConfigError when the weights path is unset or missing
     return None
-
-
-def make_predictor(params: PredictParams):
-    if params.predictor == "oracle":
-        from stages.predictors.oracle import OraclePredictor
-
-        return OraclePredictor(params.oracle)
-    raise ValueError(params.predictor)
 
 
 def chunk_ranges(ctx: StageContext) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
@@ -89,7 +129,7 @@ class PredictStage(Stage):
                            K=None if any(K_ is None for K_ in Ks) else np.stack(Ks), source_path=ctx.source.path)
         pairs = required_pairs(ranges[k], ranges[k - 1] if k > 0 else None,
                                ranges[k + 1] if k + 1 < len(ranges) else None)
-        pred = make_predictor(p).predict(chunk, pairs)
+        pred = make_predictor(p, ctx.runtime.device).predict(chunk, pairs)
         validate_prediction(pred, chunk, pairs, p.predictor)
         write_prediction(ctx.out / "pointmaps.mcap", ctx.out / "cameras.parquet", chunk, pred, pairs,
                          ctx.provenance(self.name), p.preview_points)

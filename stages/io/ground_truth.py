@@ -56,8 +56,13 @@ def _gt_topics(path: str | Path) -> set[str]:
 
 
 def has_ground_truth(path: str | Path) -> bool:
-    """True when the MCAP's summary lists ``/gt/`` channels. Raises InputError for a missing or unreadable file."""
-    return bool(_gt_topics(path))
+    """True when the MCAP's summary lists ground-truth camera poses. Raises InputError for an unreadable file."""
+    return topics.GT_CAMERA_POSE in _gt_topics(path)
+
+
+def has_scene_ground_truth(path: str | Path) -> bool:
+    """True when the log has the full per-pixel scene ground truth of `longdpm synth` (what `oracle` needs)."""
+    return set(FRAME_TOPICS) <= _gt_topics(path)
 
 
 def _require(path: str | Path, needed: tuple[str, ...]) -> None:

@@ -73,6 +73,18 @@ class RgbdFlowParams(StageParams):
     """RANSAC inlier threshold on the 3D residual after the camera motion, relative to the point's depth."""
     refine_iterations: int = Field(3, ge=0)
     """Re-select inliers and re-solve the depth-weighted Kabsch this many times after RANSAC."""
+    icp_iterations: int = Field(6, ge=0)
+    """Gauss-Newton iterations of the point-to-plane ICP + flow refinement per frame pair (0: flow only)."""
+    icp_samples: int = Field(3000, ge=10)
+    """Static (RANSAC-consistent) pixels subsampled for the refinement per frame pair."""
+    icp_sigma_rel: float = Field(0.003, gt=0)
+    """Expected point-to-plane residual of the depth, relative to depth (sensor noise)."""
+    icp_assoc_rel: float = Field(0.05, gt=0)
+    """Projective ICP associations farther than this (relative to depth) from the target plane are dropped."""
+    flow_sigma_px: float = Field(1.0, gt=0)
+    """Expected flow error in pixels: weight of the flow matches against the geometric term."""
+    huber_k: float = Field(2.0, gt=0)
+    """Huber kernel threshold of the refinement, in sigmas."""
     min_matches: int = Field(30, ge=3)
     """Fewer valid matches (or RANSAC inliers) than this: keep the previous step's motion (or identity)."""
     dynamic_baseline: int = Field(3, ge=1)
@@ -191,6 +203,12 @@ def _lift(z: np.ndarray, x: np.ndarray, y: np.ndarray, Kinv: np.ndarray) -> np.n
     return np.stack([rx * z, ry * z, rz * z], axis=-1)
 
 
+def _skew_sum(Xw: np.ndarray) -> np.ndarray:
+    """sum_n [x_n]_x for the rows of Xw (the cross-product matrix is linear in x)."""
+    x, y, z = Xw.sum(axis=0)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
 def _to_chunk(T: np.ndarray, X: np.ndarray) -> np.ndarray:
     return (X @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)).astype(np.float32)
 
@@ -291,6 +309,7 @@ class RgbdFlowPredictor:
         rng = np.random.default_rng([p.seed, int(chunk.chunk), 0x52474244])
         gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
         usable = st.depth_ok & ~st.edge
+        cams = [st.depth[j][..., None] * st.rays[j] for j in range(S)]  # camera-frame points (H, W, 3)
         prev_T = np.eye(4)
         for j in range(S - 1):
             fm = st.fwd[j]
@@ -303,22 +322,110 @@ class RgbdFlowPredictor:
             st.matches[j] = idx.size
             T_rel = None
             if idx.size >= p.min_matches:
-                if idx.size > p.ransac_samples:
-                    idx = np.sort(rng.choice(idx, p.ransac_samples, replace=False))
-                z0 = st.depth[j].ravel()[idx]
-                X = _lift(z0, gx.ravel()[idx], gy.ravel()[idx], np.linalg.inv(K[j])).astype(np.float64)
-                z1 = st.depth[j + 1][yi.ravel()[idx], xi.ravel()[idx]]
-                Y = _lift(z1, x1.ravel()[idx], y1.ravel()[idx], np.linalg.inv(K[j + 1])).astype(np.float64)
-                T_rel, n_in = self._ransac(X, Y, z0.astype(np.float64), rng, prev_T)
-                st.inliers[j] = n_in
+                sub = np.sort(rng.choice(idx, p.ransac_samples, replace=False)) if idx.size > p.ransac_samples else idx
+                X = cams[j].reshape(-1, 3)[sub].astype(np.float64)
+                Y = self._flow_targets(st.depth[j + 1], x1.ravel()[sub], y1.ravel()[sub], K[j + 1])
+                T_rel, inl = self._ransac(X, Y, X[:, 2], rng, prev_T)
+                st.inliers[j] = int(inl.sum())
+                if T_rel is not None and p.icp_iterations > 0:
+                    # geometric refinement on pixels whose flow agrees with the RANSAC motion (static)
+                    Xa = cams[j].reshape(-1, 3)[idx].astype(np.float64)
+                    Ya = self._flow_targets(st.depth[j + 1], x1.ravel()[idx], y1.ravel()[idx], K[j + 1])
+                    r = Xa @ T_rel[:3, :3].T + T_rel[:3, 3] - Ya
+                    static = np.einsum("ni,ni->n", r, r) < (p.ransac_threshold_rel * Xa[:, 2]) ** 2
+                    pick = np.flatnonzero(static)
+                    if pick.size > p.icp_samples:
+                        pick = np.sort(rng.choice(pick, p.icp_samples, replace=False))
+                    if pick.size >= p.min_matches:
+                        T_rel = self._refine(T_rel, Xa[pick], Ya[pick], cams[j + 1], usable[j + 1], K[j + 1])
             if T_rel is None:
                 T_rel = prev_T  # constant-velocity fall-back (identity at the first step)
             prev_T = T_rel
             st.T_chunk_cam[j + 1] = st.T_chunk_cam[j] @ np.linalg.inv(T_rel)
 
+    @staticmethod
+    def _flow_targets(depth1: np.ndarray, x: np.ndarray, y: np.ndarray, K1: np.ndarray) -> np.ndarray:
+        """Camera points of frame j+1 at the flow end points (bilinear depth: callers exclude depth edges)."""
+        H, W = depth1.shape
+        xc = np.clip(x.astype(np.float64), 0, W - 1)
+        yc = np.clip(y.astype(np.float64), 0, H - 1)
+        x0 = np.minimum(xc.astype(np.intp), W - 2) if W > 1 else np.zeros(xc.shape, np.intp)
+        y0 = np.minimum(yc.astype(np.intp), H - 2) if H > 1 else np.zeros(yc.shape, np.intp)
+        ax, ay = xc - x0, yc - y0
+        x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+        z = ((1 - ay) * ((1 - ax) * depth1[y0, x0] + ax * depth1[y0, x1])
+             + ay * ((1 - ax) * depth1[y1, x0] + ax * depth1[y1, x1]))
+        return _lift(z, x.astype(np.float64), y.astype(np.float64), np.linalg.inv(K1))
+
+    def _refine(self, T: np.ndarray, X: np.ndarray, Y: np.ndarray, cam1: np.ndarray, usable1: np.ndarray,
+                K1: np.ndarray) -> np.ndarray:
+        """Gauss-Newton on point-to-plane ICP (projective association into frame j+1) + flow matches X -> Y.
+
+        Residuals are normalised by ``icp_sigma_rel`` x depth (geometry) and by the flow's ``flow_sigma_px``
+        at that depth (flow), with a Huber kernel at ``huber_k`` sigmas. The flow term holds directions the
+        geometry leaves free (e.g. translation along a corridor); the geometric term is immune to flow bias.
+        """
+        p = self.p
+        H, W = usable1.shape
+        f = 0.5 * (K1[0, 0] + K1[1, 1])
+        sig_f = X[:, 2] * p.flow_sigma_px / f
+        T = T.copy()
+        for _ in range(p.icp_iterations):
+            R, t = T[:3, :3], T[:3, 3]
+            Xp = X @ R.T + t
+            # --- geometric term
+            zp = np.maximum(Xp[:, 2], 1e-6)
+            u = (K1[0, 0] * Xp[:, 0] + K1[0, 1] * Xp[:, 1]) / zp + K1[0, 2]
+            v = K1[1, 1] * Xp[:, 1] / zp + K1[1, 2]
+            ui, vi = np.rint(u).astype(np.intp), np.rint(v).astype(np.intp)
+            ok = (Xp[:, 2] > 1e-6) & (ui >= 1) & (ui < W - 1) & (vi >= 1) & (vi < H - 1)
+            ui, vi = np.where(ok, ui, 1), np.where(ok, vi, 1)
+            ok &= usable1[vi, ui] & usable1[vi, ui - 1] & usable1[vi, ui + 1] & usable1[vi - 1, ui] & usable1[vi + 1, ui]
+            Q = cam1[vi, ui].astype(np.float64)
+            n = np.cross(cam1[vi, ui + 1] - cam1[vi, ui - 1], cam1[vi + 1, ui] - cam1[vi - 1, ui]).astype(np.float64)
+            nn = np.linalg.norm(n, axis=1)
+            ok &= nn > 0
+            n /= np.maximum(nn, 1e-30)[:, None]
+            rg = np.einsum("ni,ni->n", n, Xp - Q)
+            sig_g = p.icp_sigma_rel * zp
+            ok &= np.abs(rg) < p.icp_assoc_rel * zp
+            A = np.zeros((6, 6))
+            b = np.zeros(6)
+            if ok.sum() >= 6:
+                Jg = np.hstack([n[ok], np.cross(Xp[ok], n[ok])])           # d r / d (v, w), X' += v + w x X'
+                e = rg[ok] / sig_g[ok]
+                w = np.minimum(1.0, p.huber_k / np.maximum(np.abs(e), 1e-12)) / sig_g[ok] ** 2
+                A += Jg.T @ (Jg * w[:, None])
+                b += Jg.T @ (w * rg[ok])
+            # --- flow term (3 residuals per match)
+            rf = Xp - Y
+            ef = np.linalg.norm(rf, axis=1) / sig_f
+            wf = np.minimum(1.0, p.huber_k / np.maximum(ef, 1e-12)) / sig_f ** 2
+            # J of (X' - Y) wrt (v, w): [I, -[X']x]
+            sw = wf.sum()
+            A[:3, :3] += sw * np.eye(3)
+            Xw = Xp * wf[:, None]
+            C = _skew_sum(Xw)                                  # sum w [X']x
+            A[:3, 3:] -= C
+            A[3:, :3] += C
+            A[3:, 3:] += (Xw * Xp).sum() * np.eye(3) - Xp.T @ Xw  # sum w ([X']x)^T [X']x
+            b[:3] += (wf[:, None] * rf).sum(axis=0)
+            b[3:] += np.cross(Xp, rf * wf[:, None]).sum(axis=0)
+            try:
+                xi = -np.linalg.solve(A, b)
+            except np.linalg.LinAlgError:
+                break
+            dT = np.eye(4)
+            dT[:3, :3] = cv2.Rodrigues(xi[3:].reshape(3, 1))[0]
+            dT[:3, 3] = xi[:3]
+            T = dT @ T
+            if np.linalg.norm(xi[3:]) < 1e-7 and np.linalg.norm(xi[:3]) < 1e-7 * max(float(np.median(X[:, 2])), 1.0):
+                break
+        return T
+
     def _ransac(self, X: np.ndarray, Y: np.ndarray, z: np.ndarray, rng: np.random.Generator,
-                prior: np.ndarray) -> tuple[np.ndarray | None, int]:
-        """T (4x4) mapping camera j points X onto camera j+1 points Y, and its inlier count."""
+                prior: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
+        """T (4x4) mapping camera j points X onto camera j+1 points Y (None if too few inliers), inlier mask."""
         p = self.p
         n = X.shape[0]
         M = p.ransac_iterations
@@ -337,7 +444,7 @@ class RgbdFlowPredictor:
         inl = np.einsum("ij,nj->ni", Rb, X) + tb - Y
         inl = np.einsum("ni,ni->n", inl, inl) < thr * thr
         if inl.sum() < max(p.min_matches, 3):
-            return None, int(inl.sum())
+            return None, inl
         w = 1.0 / (z * z)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = Rb, tb
@@ -352,7 +459,7 @@ class RgbdFlowPredictor:
             if new.sum() < max(p.min_matches, 3) or np.array_equal(new, inl):
                 break
             inl = new
-        return T, int(inl.sum())
+        return T, inl
 
     def _predict(self, chunk: ChunkInput, pairs: list[tuple[int, int]]) -> tuple[ChunkPrediction, RgbdFlowState]:
         p = self.p

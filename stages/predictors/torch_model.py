@@ -307,7 +307,8 @@ def rgb_to_tensor(rgb: np.ndarray, device: torch.device) -> torch.Tensor:
     """(S, H, W, 3) uint8 -> Tensor[S, 3, H, W] float32 in [0, 1] on ``device`` (uint8 travels, then converts)."""
     import torch
 
-    x = torch.from_numpy(np.ascontiguousarray(rgb)).to(device)
+    rgb = np.ascontiguousarray(rgb)
+    x = torch.from_numpy(rgb if rgb.flags.writeable else rgb.copy()).to(device)
     return x.permute(0, 3, 1, 2).float().div_(255.0)
 
 

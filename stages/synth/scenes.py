@@ -333,8 +333,8 @@ def _kubric(frames: int, seed: int, width: int, height: int) -> Scene:
 
 
 # ---------------------------------------------------------------------------------------------------- odyssey
-_ODY_WALK = np.array([3.1, 2.45])  # walking agents keep inside this ellipse (inside the camera loop) ...
-_ODY_HUB = 1.3                     # ... and outside this disc around the pillar, the hopping blob and the fly
+_ODY_WALK = np.array([3.2, 2.55])  # walking agents keep inside this ellipse (inside the camera loop) ...
+_ODY_HUB = 0.8                     # ... and outside this disc around the pillar
 _ODY_CAM_CLEAR = 0.9               # soft clearance (m) agents keep from the camera, on top of their own radius
 
 
@@ -346,25 +346,26 @@ def _ody_clamp(p: np.ndarray, margin: float) -> np.ndarray:
     return p * (_ODY_HUB + margin) / max(r, 1e-6) if r < _ODY_HUB + margin else p
 
 
-def _ody_goal(rng: np.random.Generator, cam_xy: np.ndarray, fwd_xy: np.ndarray, front: bool,
-              margin: float) -> np.ndarray:
-    """A walking goal ``margin`` inside the walkable annulus: anywhere or, if ``front``, in front of the camera."""
-    if front:
+def _ody_goal(rng: np.random.Generator, cam_xy: np.ndarray, fwd_xy: np.ndarray, here: np.ndarray | None,
+              margin: float, stride: float = 1.0) -> np.ndarray:
+    """A walking goal ``margin`` inside the walkable annulus: in front of the camera at ``cam_xy`` looking along
+    ``fwd_xy``, or ``stride`` * 1-2.5 m from ``here`` if given."""
+    if here is None:
         side = np.array([-fwd_xy[1], fwd_xy[0]])
-        ahead = rng.uniform(1.4, 3.2)
-        p = cam_xy + ahead * (fwd_xy + side * rng.uniform(-0.55, 0.55))
+        p = cam_xy + rng.uniform(1.4, 3.2) * (fwd_xy + side * rng.uniform(-0.55, 0.55))
     else:
         a = rng.uniform(0, 2 * np.pi)
-        p = np.sqrt(rng.uniform(0.3, 1.0)) * _ODY_WALK * np.array([np.cos(a), np.sin(a)])
+        p = here + stride * rng.uniform(1.0, 2.5) * np.array([np.cos(a), np.sin(a)])
     return _ody_clamp(p, margin)
 
 
 def _crowd(rng: np.random.Generator, t: np.ndarray, cam_xy: np.ndarray, cam_fwd: np.ndarray, radius: np.ndarray,
-           v_pref: np.ndarray, pause_p: np.ndarray, front_p: float,
-           substeps: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+           v_pref: np.ndarray, pause_p: np.ndarray, size_wh: np.ndarray, tan_half_fov: tuple[float, float],
+           coverage: float, substeps: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Walk n disc agents on the floor, goal to goal, with pauses, avoiding each other, the hub and the camera.
 
-    Each agent heads for a goal (in front of the camera with probability ``front_p``, else anywhere walkable) at
+    Each agent heads for a goal (in front of the camera while the others cover less than ``coverage`` of its
+    view, judged from their ``size_wh`` (n, 2) and the half field of view's tangents, else anywhere walkable) at
     its preferred speed ``v_pref``, may pause on arrival (probability ``pause_p``, 0.6-3 s, turning towards its
     next goal), and is pushed off the other agents, the hub, the camera (``cam_xy`` (F, 2) with view direction
     ``cam_fwd`` (F, 2)) and the walkable ellipse's border by exponential social forces. Returns per-frame
@@ -375,21 +376,39 @@ def _crowd(rng: np.random.Generator, t: np.ndarray, cam_xy: np.ndarray, cam_fwd:
     h = dt / substeps
     goal_rng = np.random.default_rng(rng.integers(2**63))
     pos = np.zeros((n, 2))
-    for i in range(n):  # rejection-sample separated starts away from the camera
-        for _ in range(200):
-            pos[i] = _ody_goal(rng, cam_xy[0], cam_fwd[0], False, radius[i] + 0.3)
-            if (np.linalg.norm(pos[i] - cam_xy[0]) > 2.0 + radius[i]
-                    and all(np.linalg.norm(pos[i] - pos[j]) > radius[i] + radius[j] + 0.3 for j in range(i))):
+    for i in range(n):  # rejection-sample separated starts away from the camera (else the roomiest of 300)
+        best = -np.inf
+        for _ in range(300):
+            a = rng.uniform(0, 2 * np.pi)
+            p = _ody_clamp(np.sqrt(rng.uniform(0.2, 1.0)) * _ODY_WALK * np.array([np.cos(a), np.sin(a)]),
+                           radius[i] + 0.1)
+            room = min([np.linalg.norm(p - cam_xy[0]) - 1.5] + [np.linalg.norm(p - pos[j]) - radius[j]
+                                                                 for j in range(i)]) - radius[i]
+            if room > best:
+                best, pos[i] = room, p
+            if room > 0.2:
                 break
     heading = rng.uniform(-np.pi, np.pi, n)
-    lead = max(1, int(round(1.0 / dt)))  # aim front goals at where the camera will look in ~1 s
+    lead = max(1, int(round(2.5 / dt)))  # aim front goals at where the camera will look in ~2.5 s
 
     def new_goal(i: int, f: int) -> np.ndarray:
+        # walk in front of the camera (where it will look in a while) while the others cover too little of its
+        # view, else anywhere; the crude estimate takes each agent's (width, height) box at its depth, half filled
         g = min(f + lead, F - 1)
-        return _ody_goal(goal_rng, cam_xy[g], cam_fwd[g], goal_rng.uniform() < front_p, radius[i] + 0.3)
+        rel = pos - cam_xy[g]
+        depth = rel @ cam_fwd[g]
+        lateral = np.abs(rel[:, 0] * cam_fwd[g, 1] - rel[:, 1] * cam_fwd[g, 0])
+        seen = (depth > 0.3) & (lateral < depth * tan_half_fov[0] + 0.3)
+        seen[i] = False
+        d = np.maximum(depth[seen], 0.3)
+        cover = 0.5 * np.sum(np.minimum(size_wh[seen, 0] / (2 * d * tan_half_fov[0]), 1.0)
+                             * np.minimum(size_wh[seen, 1] / (2 * d * tan_half_fov[1]), 1.0))
+        front = cover < coverage and goal_rng.uniform() < 0.9
+        return _ody_goal(goal_rng, cam_xy[g], cam_fwd[g], None if front else pos[i], radius[i] + 0.3,
+                         max(1.0, v_pref[i]))
 
     goal = np.stack([new_goal(i, 0) for i in range(n)])
-    deadline = np.linalg.norm(goal - pos, axis=1) / v_pref * 2.0 + 3.0
+    deadline = np.linalg.norm(goal - pos, axis=1) / v_pref * 1.5 + 2.0
     pause_until = np.zeros(n)
     vel = np.zeros((n, 2))
     v_max = np.maximum(1.5 * v_pref, 1.4)
@@ -408,7 +427,7 @@ def _crowd(rng: np.random.Generator, t: np.ndarray, cam_xy: np.ndarray, cam_fwd:
             if dist[i] < 0.4 and goal_rng.uniform() < pause_p[i]:
                 pause_until[i] = now + goal_rng.uniform(0.6, 3.0)
             goal[i] = new_goal(i, f)
-            deadline[i] = max(now, pause_until[i]) + np.linalg.norm(goal[i] - pos[i]) / v_pref[i] * 2.0 + 3.0
+            deadline[i] = max(now, pause_until[i]) + np.linalg.norm(goal[i] - pos[i]) / v_pref[i] * 1.5 + 2.0
         to_goal = goal - pos
         dist = np.maximum(np.linalg.norm(to_goal, axis=1), 1e-9)
         walking = now >= pause_until
@@ -549,16 +568,21 @@ def _odyssey(frames: int, seed: int, width: int, height: int) -> Scene:
     cabinet_top = np.array([4.9 * sx, 3.9 * sy, 0.9])
 
     # a crowd walking inside the camera loop: articulated walkers (one slow stroller, one runner, the rest at
-    # walking pace; some children) and deforming crawlers, stopping and going, crossing in front of the camera
+    # walking pace; some children), deforming crawlers and a hopping blob, stopping and going, crossing in front of
+    # the camera, some slow, some fast
     n_walk, n_crawl = int(rng.integers(6, 9)), 2
     size = np.where(rng.uniform(size=n_walk) < 0.2, rng.uniform(0.65, 0.8, n_walk), rng.uniform(0.9, 1.08, n_walk))
     v_walk = rng.uniform(0.85, 1.35, n_walk)
     v_walk[0], v_walk[1] = rng.uniform(0.3, 0.5), rng.uniform(1.8, 2.3)
     crawl_len = rng.uniform(0.32, 0.42, n_crawl)
-    radius = np.concatenate([0.32 * size, 1.2 * crawl_len])
-    v_pref = np.concatenate([v_walk, rng.uniform(0.15, 0.4, n_crawl)])
-    pause_p = np.concatenate([rng.uniform(0.3, 0.8, n_walk), rng.uniform(0.5, 0.9, n_crawl)])
-    xy, heading, speed = _crowd(rng, t, eye[:, :2], fwd, radius, v_pref, pause_p, front_p=0.5)
+    blob_r = rng.uniform(0.24, 0.3)
+    radius = np.concatenate([0.32 * size, 1.2 * crawl_len, [1.25 * blob_r]])
+    v_pref = np.concatenate([v_walk, rng.uniform(0.15, 0.4, n_crawl), [rng.uniform(0.5, 0.9)]])
+    pause_p = np.concatenate([rng.uniform(0.3, 0.8, n_walk), rng.uniform(0.5, 0.9, n_crawl), [0.5]])
+    size_wh = np.concatenate([np.stack([0.5 * size, 1.76 * size], -1), np.stack([1.6 * crawl_len, 1.1 * crawl_len], -1),
+                              [[2.0 * blob_r, 3.0 * blob_r]]])
+    tan_half = (0.5 * width / K[0, 0], 0.5 * height / K[1, 1])
+    xy, heading, speed = _crowd(rng, t, eye[:, :2], fwd, radius, v_pref, pause_p, size_wh, tan_half, coverage=0.27)
     for i in range(n_walk):
         _add_walker(b, rng, t, f"walker_{chr(ord('a') + i)}", float(size[i]), xy[:, i], heading[:, i], speed[:, i])
     for j in range(n_crawl):  # peristaltic squash and stretch along the heading, volume preserving
@@ -567,20 +591,18 @@ def _odyssey(frames: int, seed: int, width: int, height: int) -> Scene:
         half = r * np.stack([k, 0.75 / np.sqrt(k), 0.55 / np.sqrt(k)], -1)
         centre = np.concatenate([xy[:, i], half[:, 2:]], axis=1)
         b.add(f"crawler_{j}", "ellipsoid", _texture(rng, "noise", r, 6.0), affine(rot_z(heading[:, i]), centre, half))
-
-    # deforming blob hopping around the pillar: volume-preserving squash and stretch
-    r = rng.uniform(0.24, 0.3)
-    psi = rng.uniform(0, 2 * np.pi) + rng.choice([-1, 1]) * 2 * np.pi / rng.uniform(2.5, 4.0) * t
+    # the blob hops along (in place while it pauses) with volume-preserving squash and stretch
+    r = blob_r
     hop = np.pi * rng.uniform(1.2, 1.8) * t
     k = 1.0 + 0.3 * np.cos(2 * hop)
     half = np.stack([r / np.sqrt(k), r / np.sqrt(k), r * k], -1)
-    centre = np.stack([1.0 * np.cos(psi), 1.0 * np.sin(psi), r * k + 0.45 * np.abs(np.sin(hop))], -1)
-    b.add("blob", "ellipsoid", _texture(rng, "noise", r, 6.0), affine(rot_z(psi), centre, half))
+    centre = np.concatenate([xy[:, -1], (r * k + 0.45 * np.abs(np.sin(hop)))[:, None]], axis=1)
+    b.add("blob", "ellipsoid", _texture(rng, "noise", r, 6.0), affine(rot_z(heading[:, -1]), centre, half))
 
-    # fast fly orbiting the pillar: repeatedly hidden behind it
+    # fast fly orbiting the pillar above the heads: repeatedly hidden behind it
     r = 0.12
     psi = rng.uniform(0, 2 * np.pi) + rng.choice([-1, 1]) * 2 * np.pi / rng.uniform(0.8, 1.1) * t
-    centre = np.stack([0.9 * np.cos(psi), 0.9 * np.sin(psi), 1.9 + 0.15 * np.sin(3.1 * t)], -1)
+    centre = np.stack([0.9 * np.cos(psi), 0.9 * np.sin(psi), 2.3 + 0.15 * np.sin(3.1 * t)], -1)
     b.add("fly", "ellipsoid", _texture(rng, "checker", r, 12.0), affine(rot_z(3 * psi), centre, [r, r, r]))
 
     # two balloons drifting slowly above the heads on one circle (opposite sides), breathing
