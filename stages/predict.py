@@ -126,7 +126,8 @@ class PredictStage(Stage):
         chunk = ChunkInput(chunk=k, frames=np.arange(s, e + 1), log_time_ns=times[s:e + 1],
                            rgb=np.stack([f.rgb for f in frames]),
                            depth_m=None if any(d is None for d in depth) else np.stack(depth),
-                           K=None if any(K_ is None for K_ in Ks) else np.stack(Ks), source_path=ctx.source.path)
+                           K=None if any(K_ is None for K_ in Ks) else np.stack(Ks), source_path=ctx.source.path,
+                           log_id=ctx.source.sha256)
         pairs = required_pairs(ranges[k], ranges[k - 1] if k > 0 else None,
                                ranges[k + 1] if k + 1 < len(ranges) else None)
         pred = make_predictor(p, ctx.runtime.device).predict(chunk, pairs)

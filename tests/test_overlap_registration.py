@@ -112,7 +112,7 @@ def assert_sane(r, shape=(H, W)) -> None:
 # ------------------------------------------------------------------------------------------------ params
 def test_params_defaults_and_validation():
     p = RegistrationParams()
-    assert p.method == "static" and p.irls_kernel == "huber" and p.irls_iterations == 5
+    assert p.method == "static-irls" and p.irls_kernel == "huber" and p.irls_iterations == 5
     for bad in (dict(gamma_stat=0.0), dict(gamma_c=-0.1), dict(min_anchors=2), dict(min_spread=17),
                 dict(method="icp"), dict(irls_kernel="tukey"), dict(max_points=0), dict(unknown=1)):
         with pytest.raises(ValidationError):

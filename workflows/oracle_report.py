@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.fingerprint import file_sha256
 from stages.chunk import plan_chunks
 from stages.geometry.rest_pose import points_at_time
 from stages.geometry.sim3 import umeyama_sim3
@@ -39,7 +40,8 @@ def chunk_prediction(log_path: str, ranges: list[tuple[int, int]], k: int, param
     s, e = ranges[k]
     frames = log.read_frames(int(times[s]), int(times[e]))
     chunk = ChunkInput(chunk=k, frames=np.arange(s, e + 1), log_time_ns=np.asarray(times[s:e + 1]),
-                       rgb=np.stack([f.rgb for f in frames]), depth_m=None, K=None, source_path=str(log_path))
+                       rgb=np.stack([f.rgb for f in frames]), depth_m=None, K=None, source_path=str(log_path),
+                       log_id=file_sha256(log_path))
     pairs = required_pairs(ranges[k], ranges[k - 1] if k else None, ranges[k + 1] if k + 1 < len(ranges) else None)
     gt = read_gt_frames(log_path, int(times[s]), int(times[e]))
     return OraclePredictor(params).predict(chunk, pairs), gt

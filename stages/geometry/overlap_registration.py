@@ -57,9 +57,11 @@ base-window estimate (before) and the returned ``S_a_b`` (after), divided by chu
 
 Defaults: ``gamma_c = 0.25`` drops tracks whose excess confidence is under a quarter of the typical one (log-
 confidence > 1.4 below the median: occlusion boundaries and flagged foreground in the oracle model, ~0.3 % of
-ordinary pixels under its jitter); ``gamma_stat = 0.02`` sits ~2x above the static jitter of same-point maps
-(oracle: 0.2 % per time, max over 6 pairs ~1 %) and below the displacement of a walking person over 4 frames at
-30 fps (~3 % of depth); ``min_anchors = 200`` / ``min_spread = 4`` of 16 cells reject a corner patch;
+ordinary pixels under its jitter); ``gamma_stat = 0.01`` sits above the static jitter of same-point maps (oracle:
+0.2 % per time along the ray, so ~0.3 % between two times and ~0.6 % for the max over the 6 pairs of a 4-frame
+overlap) and well below the displacement of a walking person over 4 frames at 30 fps (~3 % of depth), so slow
+movers are caught too (chosen on the tuning seed 100, never on the reported seeds 0-2: on odyssey 0.02 -> 0.01
+lowered static-irls ATE from 0.053 to 0.047); ``min_anchors = 200`` / ``min_spread = 4`` of 16 cells reject a corner patch;
 ``irls_delta_rel = 0.1`` and 5 iterations are VGGT-Long's (its units are ~ the mean depth); ``max_points = 1e5``
 keeps the statistical error of a fit far below the predictor's (~1e-4 relative) at ~5 ms per Umeyama.
 
@@ -99,13 +101,13 @@ UNINFORMATIVE_EXCESS = 1e-6
 class RegistrationParams(StageParams):
     """Overlap registration of one adjacent chunk pair (see the module docstring for the exact semantics)."""
 
-    method: Method = "static"
+    method: Method = "static-irls"
     """base-window (camera pose chain), all-pixels (unweighted Umeyama, baseline b), all-pixels-irls (VGGT-Long,
     baseline c), static (eq. 1-2 weighted Umeyama on static anchors), static-irls (static + robust IRLS)."""
     gamma_c: float = Field(0.25, ge=0.0, le=10.0)
     """Confidence gate: a (tau, u) track passes when its mean excess confidence over the overlap, mean_t c - 1, is at
     least gamma_c x the overlap's median excess (in both chunks). Scale-free; 0 disables the gate."""
-    gamma_stat: float = Field(0.02, gt=0.0)
+    gamma_stat: float = Field(0.01, gt=0.0)
     """Rigidity threshold relative to the chunk's median overlap depth: a point is static when the largest
     displacement of the same physical point between two overlap times is below gamma_stat x median depth."""
     min_anchors: int = Field(200, ge=3)

@@ -30,6 +30,7 @@ class ChunkInput:
     depth_m: np.ndarray | None    # (S, H, W) float32
     K: np.ndarray | None          # (S, 3, 3) float64
     source_path: str              # the log (simulated predictors read its /gt/ channels)
+    log_id: str = ""              # content hash of the log (keys per-frame randomness of simulated predictors)
 
     @property
     def shape_hw(self) -> tuple[int, int]:

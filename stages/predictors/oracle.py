@@ -9,12 +9,16 @@ s_k..e_k (u_tau = (tau - s_k) / (S - 1) in [0, 1] is the position inside the chu
 2. Geometry drift E_tau, a rigid random walk that starts at the identity at s_k and grows with tau
    (``pose_rot_deg``, ``pose_trans_rel`` per frame step). It moves source frame tau's whole point map and its
    predicted camera together. On top, the predicted camera alone gets an independent per-frame error
-   (``camera_rot_deg``, ``camera_trans_rel``; none on the chunk's first camera, which defines the chunk frame):
+   (``camera_rot_deg``, ``camera_trans_rel``, also growing towards the chunk ends; none on the chunk's first
+   camera, which defines the chunk frame):
    a camera head is a separate estimate that is not exactly consistent with the dense point maps (VGGT-style
    models predict both; their point maps are the denser, better-constrained output).
 3. Depth error along each camera ray, relative to depth: a spatially smooth random field (``field_std``,
-   correlation length ~ image width / ``field_cells``) that evolves with AR(1) coefficient ``field_rho`` from
-   frame to frame (correlated in space and time), plus i.i.d. noise (``iid_std``), plus a chunk scale drift
+   correlation length ~ image width / ``field_cells``), correlated in space and time. A share
+   ``field_image_share`` of its variance is determined by the frame itself (keyed by log and frame, varying
+   smoothly along the video), so the same frame seen in two chunks errs alike, as a feed-forward network's
+   depth error is largely a function of the image; the rest is chunk-specific and evolves with AR(1)
+   coefficient ``field_rho`` from frame to frame. Plus i.i.d. noise (``iid_std``), plus a chunk scale drift
    epsilon_k * u_tau (``scale_drift``), all multiplied by an end-of-chunk factor 1 + ``edge_boost`` *
    (2 |u_tau - 1/2|)^2, and extra noise near occlusion boundaries (``boundary_std``).
 4. Moving objects: each dynamic object o gets a chunk-dependent rigid error, a rotation about its centroid
@@ -68,7 +72,9 @@ class OracleParams(StageParams):
     field_cells: int = Field(5, ge=1)
     """Correlation length of the smooth field: about image width / field_cells."""
     field_rho: float = Field(0.85, ge=0, le=1)
-    """Frame-to-frame AR(1) coefficient of the smooth field (temporal correlation)."""
+    """Frame-to-frame AR(1) coefficient of the chunk-specific part of the smooth field (temporal correlation)."""
+    field_image_share: float = Field(0.7, ge=0, le=1)
+    """Share of the smooth field's variance fixed by the frame itself (the same in every chunk seeing it)."""
     scale_drift: float = Field(0.01, ge=0)
     """Std of the per-chunk depth scale drift reached at the chunk's last frame."""
     edge_boost: float = Field(0.5, ge=0)
@@ -110,6 +116,21 @@ def _smooth_field(rng: np.random.Generator, h: int, w: int, cells: int) -> np.nd
     coarse = rng.normal(0.0, 1.0, (gh, gw)).astype(np.float32)
     f = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
     return f / max(float(f.std()), 1e-6)
+
+
+IMAGE_FIELD_PERIOD = 8
+"""Frames between independent image-determined fields; in between they blend smoothly (temporal correlation)."""
+
+
+def _image_field(log_id: str, seed: int, frame: int, h: int, w: int, cells: int) -> np.ndarray:
+    """Unit-std smooth field that depends only on (log, frame), not on the chunk: variance-preserving blend of
+    the fields of the surrounding anchor frames."""
+    key = int.from_bytes(hashlib.sha256(log_id.encode()).digest()[:8], "little")
+    a, frac = divmod(frame, IMAGE_FIELD_PERIOD)
+    f0 = _smooth_field(np.random.default_rng([seed, key, a]), h, w, cells)
+    f1 = _smooth_field(np.random.default_rng([seed, key, a + 1]), h, w, cells)
+    phase = 0.5 * np.pi * frac / IMAGE_FIELD_PERIOD
+    return np.cos(phase) * f0 + np.sin(phase) * f1
 
 
 def _boundary_mask(depth: np.ndarray, px: int) -> np.ndarray:
@@ -173,6 +194,10 @@ class OraclePredictor:
         for j in range(1, S):
             fresh = _smooth_field(rng, H, W, p.field_cells)
             fields[j] = p.field_rho * fields[j - 1] + np.sqrt(1 - p.field_rho ** 2) * fresh
+        image_share = np.sqrt(p.field_image_share)
+        for j, f in enumerate(chunk.frames):
+            fields[j] = (image_share * _image_field(chunk.log_id, p.seed, int(f), H, W, p.field_cells)
+                         + np.sqrt(1.0 - p.field_image_share) * fields[j])
         drift = rng.normal(0.0, p.scale_drift)
 
         # 4. per-object rigid errors for this chunk.
@@ -232,8 +257,8 @@ class OraclePredictor:
         E_cam = E.copy()
         for j in range(1, S):
             jitter = np.eye(4)
-            jitter[:3, :3] = _small_rotation(rng, np.deg2rad(p.camera_rot_deg))
-            jitter[:3, 3] = rng.normal(0.0, p.camera_trans_rel * median_depth, 3)
+            jitter[:3, :3] = _small_rotation(rng, np.deg2rad(p.camera_rot_deg) * edge[j])
+            jitter[:3, 3] = rng.normal(0.0, p.camera_trans_rel * median_depth * edge[j], 3)
             E_cam[j] = jitter @ E[j]
         T_pred = np.einsum("sij,sjk->sik", E_cam, T_chunk_cam)
         T_pred[:, :3, 3] *= sigma

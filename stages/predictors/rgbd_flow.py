@@ -4,39 +4,49 @@ No learned model: the chunk's geometry comes from the sensor depth, its motion f
 Per chunk of S frames (local index j = 0..S-1):
 
 1. Flow. DIS (``dis_preset``) between consecutive grey frames, forward F_j (j -> j+1) and backward B_j
-   (j+1 -> j). A forward vector is kept when the backward flow sampled at its end point brings it back within
-   ``fb_threshold_px`` (forward-backward consistency; fails at occlusions, out-of-view motion and flow errors);
-   the same test runs for the backward field.
-2. Ego-motion. Consistent matches whose depth is valid at both ends (> 0, inside [``min_depth_m``,
-   ``max_depth_m``], away from depth discontinuities) are lifted to 3D in their cameras. On a seeded random
-   subsample (``ransac_samples``) a 3-point RANSAC (``ransac_iterations`` hypotheses, inlier residual
-   ``ransac_threshold_rel`` x depth) picks the rigid motion, refined by depth-weighted Kabsch
-   (:func:`stages.geometry.sim3.umeyama_sim3`, ``with_scale=False``) on its inliers. Chaining the steps gives
-   ``T_chunk_cam`` (first camera = identity) at metric scale.
+   (j+1 -> j). A vector is kept when the opposite flow sampled at its end point brings it back within
+   ``fb_threshold_px + fb_threshold_rel |F|`` (forward-backward consistency; fails at occlusions, out-of-view
+   motion and gross flow errors).
+2. Ego-motion, per consecutive pair. Consistent matches whose depth is valid at both ends (inside
+   [``min_depth_m``, ``max_depth_m``], away from depth discontinuities) are lifted to 3D in their cameras. On
+   a seeded random subsample (``ransac_samples``) a 3-point RANSAC (``ransac_iterations`` hypotheses plus the
+   previous step's motion, MSAC score, inlier residual ``ransac_threshold_rel`` x depth) picks the rigid
+   motion, re-solved by depth-weighted Kabsch (:func:`stages.geometry.sim3.umeyama_sim3`, ``with_scale=False``)
+   on its inliers. Then ``icp_iterations`` Gauss-Newton steps refine it on the RANSAC-consistent (static)
+   pixels, jointly on point-to-plane ICP against the next frame's depth (projective association) and on the
+   flow matches: flow alone is biased on aperture-limited or aliased texture (0.05-0.1 deg per frame), depth
+   geometry is not, and the flow term holds the directions the geometry leaves free (translation along a
+   corridor). Chaining the steps gives ``T_chunk_cam`` (first camera = identity) at metric scale.
 3. Tracks. For source frame i the flow is chained to every needed target t (forward for t > i, backward for
    t < i) by bilinear sampling of the flow fields at the tracked positions (``cv2.remap``). A track stays valid
-   while every step passes the forward-backward test and stays inside the image. P_i(t) is the depth at t at the
-   tracked pixel (nearest sample) lifted in camera t and moved to the chunk frame with T_chunk_cam[t]; P_i(i) is
-   the depth of frame i lifted. Lost tracks (occluded, left the view, no depth at t) fall back to the static
-   assumption P_i(t) = P_i(i) with low confidence. Invalid depth (0, NaN, below ``min_depth_m``) is filled with
-   the nearest valid depth of the frame (its median when none is valid) at confidence near 1; depth beyond
-   ``max_depth_m`` (e.g. sky in a rendered log) is clamped to it at the same confidence.
+   while every step passes the forward-backward test, stays inside the image and does not jump surfaces (the
+   depth at its new position within ``track_jump_rel`` of its previous point's depth in the new camera).
+   P_i(t) is the depth at t at the tracked pixel (nearest sample) lifted in camera t and moved to the chunk frame
+   with T_chunk_cam[t]; P_i(i) is the depth of frame i lifted. Lost tracks (occluded, left the view, no depth
+   at t) fall back to the static assumption P_i(t) = P_i(i) with low confidence. Invalid depth (0, NaN, below
+   ``min_depth_m``) is filled with the nearest valid depth of the frame (its median when none is valid) at
+   confidence near 1; depth beyond ``max_depth_m`` (e.g. sky in a rendered log) is clamped to it, same
+   confidence.
 4. Dynamic pixels. Each source frame's pixels are tracked ``dynamic_baseline`` frames ahead (behind at the end
-   of the chunk); a pixel whose tracked 3D point moved, in the chunk frame, by more than
-   ``dynamic_threshold_rel`` x its depth is flagged dynamic (the 3D residual after removing the ego-motion).
-5. Confidence C = 1 + exp(x) with x = ``conf_base`` minus penalties: per pixel of accumulated
-   forward-backward error (``conf_fb_scale``), per frame of track length (``conf_track_scale``), per unit of
-   the 3D residual in ``dynamic_threshold_rel`` units (``conf_residual_scale``, capped), for dynamic flags
+   of the chunk; one frame where the longer track is lost). The residual is the relative 3D distance between
+   the tracked point and the static prediction (the source's own point seen from the target camera), with its
+   along-ray part measured point-to-plane so that sub-pixel drift on slanted surfaces is not motion; above
+   ``dynamic_threshold_rel`` x depth a pixel is flagged dynamic.
+5. Confidence C = 1 + exp(x) with x = ``conf_base`` minus penalties: per unit of accumulated
+   forward-backward error (``conf_fb_scale``), per frame of track length (``conf_track_scale``), per
+   ``dynamic_threshold_rel`` of residual (``conf_residual_scale``, capped), for dynamic flags
    (``conf_dynamic_penalty``) and depth discontinuities (``conf_edge_penalty``); lost tracks get
-   ``conf_lost`` and filled / clamped depth ``conf_invalid``.
+   ``conf_lost`` (minus the dynamic penalty) and filled / clamped depth ``conf_invalid``.
 
-Deterministic: the RANSAC subsamples and hypotheses come from ``seed`` and the chunk index; DIS and the
-rest are deterministic for a fixed OpenCV build. :meth:`RgbdFlowPredictor.analyse` returns the intermediate
-per-chunk state (poses, dynamic flags, per-step inlier counts) for diagnostics and tests.
+Deterministic: the RANSAC subsamples and hypotheses come from ``seed`` and the chunk index, and results do not
+depend on the OpenCV thread count. :meth:`RgbdFlowPredictor.analyse` also returns the intermediate state
+(:class:`RgbdFlowState`: flows, per-step inliers, dynamic flags, residuals) for diagnostics and tests.
+Cost at 320 x 240: ~2 x 5 ms of DIS per frame pair plus ~10 ms of numpy per frame and ~2 ms per point map.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -55,10 +65,16 @@ _BIG = 1.0e4  # forward-backward error given to vectors that leave the image / s
 
 
 class RgbdFlowParams(StageParams):
+    """Params of the ``rgbd-flow`` predictor (see the module docstring for the method)."""
+
     dis_preset: Literal["ultrafast", "fast", "medium"] = "medium"
-    """OpenCV DIS optical-flow preset (medium ~5 ms, fast ~1.5 ms per 320x240 flow on 2 cores)."""
+    """OpenCV DIS optical-flow preset (per 320x240 flow on 2 cores: medium ~5 ms, fast ~1.5 ms; fast loses
+    accuracy on small images and large motions)."""
     fb_threshold_px: float = Field(1.0, gt=0)
-    """Forward-backward consistency threshold in pixels: larger errors invalidate a flow vector (per step)."""
+    """Forward-backward consistency threshold in pixels: a flow vector is kept when |F(x) + B(x + F(x))| <
+    fb_threshold_px + fb_threshold_rel |F(x)| (per step)."""
+    fb_threshold_rel: float = Field(0.05, ge=0)
+    """Part of the forward-backward threshold proportional to the flow magnitude (large motions are less exact)."""
     min_depth_m: float = Field(0.1, ge=0)
     """Depth below this (metres) is treated as invalid (sensor noise / no return) and filled."""
     max_depth_m: float = Field(80.0, gt=0)
@@ -66,27 +82,36 @@ class RgbdFlowParams(StageParams):
     edge_threshold_rel: float = Field(0.05, gt=0)
     """Relative depth jump to a 4-neighbour that marks a depth discontinuity (mixed / flying pixels)."""
     ransac_samples: int = Field(2000, ge=10)
-    """Matches subsampled per consecutive frame pair for the ego-motion RANSAC and refinement."""
-    ransac_iterations: int = Field(256, ge=1)
+    """Matches subsampled per consecutive frame pair for the ego-motion RANSAC and its Kabsch re-solve."""
+    ransac_iterations: int = Field(128, ge=1)
     """3-point rigid-motion hypotheses per consecutive frame pair."""
     ransac_threshold_rel: float = Field(0.01, gt=0)
     """RANSAC inlier threshold on the 3D residual after the camera motion, relative to the point's depth."""
-    refine_iterations: int = Field(3, ge=0)
-    """Re-select inliers and re-solve the depth-weighted Kabsch this many times after RANSAC."""
-    icp_iterations: int = Field(6, ge=0)
+    ransac_score_points: int = Field(500, ge=10)
+    """Matches each RANSAC hypothesis is scored on (a fixed random subset of the subsample; speed)."""
+    refine_iterations: int = Field(3, ge=1)
+    """Depth-weighted Kabsch re-solves on the RANSAC inliers (re-selecting the inliers after each)."""
+    icp_iterations: int = Field(3, ge=0)
     """Gauss-Newton iterations of the point-to-plane ICP + flow refinement per frame pair (0: flow only)."""
     icp_samples: int = Field(3000, ge=10)
     """Static (RANSAC-consistent) pixels subsampled for the refinement per frame pair."""
-    icp_sigma_rel: float = Field(0.003, gt=0)
+    icp_sigma_rel: float = Field(0.002, gt=0)
     """Expected point-to-plane residual of the depth, relative to depth (sensor noise)."""
     icp_assoc_rel: float = Field(0.05, gt=0)
     """Projective ICP associations farther than this (relative to depth) from the target plane are dropped."""
-    flow_sigma_px: float = Field(1.0, gt=0)
+    flow_sigma_px: float = Field(3.0, gt=0)
     """Expected flow error in pixels: weight of the flow matches against the geometric term."""
+    flow_sigma_rel: float = Field(0.2, ge=0)
+    """Part of the expected flow error proportional to the flow magnitude (large flows are less exact)."""
+    normal_step_px: int = Field(2, ge=1)
+    """Half-width in pixels of the central differences that give the ICP target normals (wider = less noisy)."""
     huber_k: float = Field(2.0, gt=0)
     """Huber kernel threshold of the refinement, in sigmas."""
     min_matches: int = Field(30, ge=3)
     """Fewer valid matches (or RANSAC inliers) than this: keep the previous step's motion (or identity)."""
+    track_jump_rel: float = Field(0.1, gt=0)
+    """A track dies when the depth at its new position differs from its previous point's depth in the new
+    camera by more than this (relative; occlusion boundaries). Must exceed a moving object's per-frame motion."""
     dynamic_baseline: int = Field(3, ge=1)
     """Frames between a source frame and the target its 3D residual (dynamic test) is measured at."""
     dynamic_threshold_rel: float = Field(0.02, gt=0)
@@ -96,7 +121,7 @@ class RgbdFlowParams(StageParams):
     conf_base: float = 3.0
     """Log-confidence x of a well-measured static point (C = 1 + exp(x))."""
     conf_fb_scale: float = Field(1.0, ge=0)
-    """Log-confidence lost per pixel of forward-backward error accumulated along the track."""
+    """Log-confidence lost per unit of forward-backward error (in threshold units) accumulated along the track."""
     conf_track_scale: float = Field(0.05, ge=0)
     """Log-confidence lost per frame of track length |t - i|."""
     conf_residual_scale: float = Field(0.5, ge=0)
@@ -119,40 +144,54 @@ class RgbdFlowParams(StageParams):
 
 @dataclass
 class RgbdFlowState:
-    """Per-chunk intermediate results of :meth:`RgbdFlowPredictor.analyse` (local frame indices)."""
+    """Per-chunk intermediate results of :meth:`RgbdFlowPredictor.analyse` (local frame indices j = 0..S-1)."""
 
     T_chunk_cam: np.ndarray                  # (S, 4, 4) camera-to-chunk, metric
     depth: np.ndarray                        # (S, H, W) float32 depth used for lifting (filled / clamped)
-    depth_ok: np.ndarray                     # (S, H, W) bool: measured depth inside the range
+    depth_ok: np.ndarray                     # (S, H, W) bool: measured depth inside [min_depth_m, max_depth_m]
     edge: np.ndarray                         # (S, H, W) bool: depth discontinuity
-    fwd: list[np.ndarray]                    # S-1 (H, W, 3) float32: [dx, dy, fb error] of F_j
-    bwd: list[np.ndarray]                    # S-1 (H, W, 3) float32: [dx, dy, fb error] of B_j
-    matches: np.ndarray                      # (S-1,) valid 3D-3D matches per step
-    inliers: np.ndarray                      # (S-1,) RANSAC/refinement inliers per step (0: motion not estimated)
+    cams: np.ndarray                         # (S, 3, H, W) float32 camera-frame points of ``depth`` (planes)
+    normals: np.ndarray                      # (S, 3, H, W) float32 unit normals facing the camera (0: undefined)
+    fwd: list[np.ndarray] = field(default_factory=list)  # S-1 (H, W, 3): [dx, dy, fb error / threshold] of F_j
+    bwd: list[np.ndarray] = field(default_factory=list)  # S-1 (H, W, 3): the same for B_j (j+1 -> j)
+    matches: np.ndarray | None = None        # (S-1,) consistent 3D-3D matches per step
+    inliers: np.ndarray | None = None        # (S-1,) RANSAC inliers per step (0: motion not estimated)
     dynamic: np.ndarray | None = None        # (S, H, W) bool: dynamic flag per source frame
     residual: np.ndarray | None = None       # (S, H, W) float32 relative 3D residual (0 where unknown)
-    rays: list[np.ndarray] = field(default_factory=list)  # S (H, W, 3) K^-1 [u, v, 1]
+    residual_known: np.ndarray | None = None  # (S, H, W) bool: where a residual could be measured
 
 
 class _Track:
-    """Dense track of every pixel of one source frame: positions, validity and accumulated fb error."""
+    """Dense track of every pixel of one source frame: positions, validity, accumulated fb error (in units of
+    the forward-backward threshold) and the measured depth at the current position (0: none)."""
 
-    __slots__ = ("x", "y", "ok", "err", "frame")
+    __slots__ = ("x", "y", "ok", "err", "z")
 
-    def __init__(self, gx: np.ndarray, gy: np.ndarray, frame: int):
+    def __init__(self, gx: np.ndarray, gy: np.ndarray, z: np.ndarray):
         self.x, self.y = gx.copy(), gy.copy()
         self.ok = np.ones(gx.shape, bool)
         self.err = np.zeros(gx.shape, np.float32)
-        self.frame = frame
+        self.z = z.copy()
 
-    def step(self, fmap: np.ndarray, thr: float, frame: int) -> None:
+    def step(self, fmap: np.ndarray, zprobe: np.ndarray, T_next_prev: np.ndarray, Kinv_prev: np.ndarray,
+             jump_rel: float) -> None:
+        """Follow one flow field ([dx, dy, fb error in threshold units]) sampled bilinearly at the positions.
+
+        A track also dies when the depth measured at its new position (``zprobe``: depth of the next frame,
+        0 where invalid) disagrees by more than ``jump_rel`` with the depth its previous point has in the next
+        camera (``T_next_prev``, the ego-motion): it slid onto another surface (occlusion boundary)."""
+        a = (T_next_prev[2, :3] @ Kinv_prev).astype(np.float32)
+        zpred = self.z * (a[0] * self.x + a[1] * self.y + a[2]) + np.float32(T_next_prev[2, 3])
         s = cv2.remap(fmap, self.x, self.y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                       borderValue=(0.0, 0.0, _BIG, 0.0))
         self.x += s[..., 0]
         self.y += s[..., 1]
-        self.ok &= s[..., 2] < thr
-        self.err += np.minimum(s[..., 2], thr)
-        self.frame = frame
+        e = s[..., 2]
+        z = cv2.remap(zprobe, self.x, self.y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        jump = (self.z > 0) & (z > 0) & (np.abs(z - zpred) > jump_rel * np.abs(zpred))
+        self.ok &= (e < 1.0) & ~jump
+        self.err += np.minimum(e, 1.0)
+        self.z = z
 
 
 def _edges(depth: np.ndarray, rel: float) -> np.ndarray:
@@ -182,6 +221,43 @@ def _fill_nearest(depth: np.ndarray, ok: np.ndarray, fallback: float) -> np.ndar
     return np.where(ok, depth, lut[labels]).astype(np.float32)
 
 
+def _lift(z: np.ndarray, x: np.ndarray, y: np.ndarray, Kinv: np.ndarray) -> np.ndarray:
+    """Camera-frame points as planes (3, ...) of depth z at pixel positions (x, y)."""
+    dt = z.dtype
+    k = Kinv.astype(dt)
+    rx = k[0, 0] * x + k[0, 1] * y + k[0, 2]
+    ry = k[1, 1] * y + k[1, 2] if k[1, 0] == 0 else k[1, 0] * x + k[1, 1] * y + k[1, 2]
+    rz = k[2, 0] * x + k[2, 1] * y + k[2, 2]
+    return np.stack([rx * z, ry * z, rz * z])
+
+
+def _transform(T: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 rigid transform to planes X (3, ...) (same dtype out)."""
+    R = T[:3, :3].astype(X.dtype)
+    t = T[:3, 3].astype(X.dtype)
+    return np.stack([R[k, 0] * X[0] + R[k, 1] * X[1] + R[k, 2] * X[2] + t[k] for k in range(3)])
+
+
+def _normals(cam: np.ndarray, usable: np.ndarray, s: int) -> np.ndarray:
+    """Unit normals (3, H, W) of camera-frame point planes by central differences of half-width s, facing the
+    camera; zero where a stencil pixel is not usable (invalid depth, depth edge) or at the image border."""
+    H, W = usable.shape
+    n = np.zeros((3, H, W), np.float32)
+    if H <= 2 * s or W <= 2 * s:
+        return n
+    dx = cam[:, s:H - s, 2 * s:] - cam[:, s:H - s, :W - 2 * s]
+    dy = cam[:, 2 * s:, s:W - s] - cam[:, :H - 2 * s, s:W - s]
+    m = np.stack([dx[1] * dy[2] - dx[2] * dy[1], dx[2] * dy[0] - dx[0] * dy[2], dx[0] * dy[1] - dx[1] * dy[0]])
+    norm = np.sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2])
+    c = cam[:, s:H - s, s:W - s]
+    ok = (usable[s:H - s, s:W - s] & usable[s:H - s, 2 * s:] & usable[s:H - s, :W - 2 * s] & usable[2 * s:, s:W - s]
+          & usable[:H - 2 * s, s:W - s] & (norm > 0))
+    facing = m[0] * c[0] + m[1] * c[1] + m[2] * c[2]
+    scale = np.where(ok, np.where(facing > 0, -1.0, 1.0) / np.maximum(norm, 1e-30), 0.0).astype(np.float32)
+    n[:, s:H - s, s:W - s] = m * scale
+    return n
+
+
 def _batched_kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rigid (R, t) with Q ~ R P + t for each of M point triples: P, Q (M, k, 3) -> R (M, 3, 3), t (M, 3)."""
     cp, cq = P.mean(axis=1), Q.mean(axis=1)
@@ -195,22 +271,10 @@ def _batched_kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return R, t
 
 
-def _lift(z: np.ndarray, x: np.ndarray, y: np.ndarray, Kinv: np.ndarray) -> np.ndarray:
-    """Camera-frame points (..., 3) of depth z at pixel positions (x, y)."""
-    rx = Kinv[0, 0] * x + Kinv[0, 1] * y + Kinv[0, 2]
-    ry = Kinv[1, 0] * x + Kinv[1, 1] * y + Kinv[1, 2]
-    rz = Kinv[2, 0] * x + Kinv[2, 1] * y + Kinv[2, 2]
-    return np.stack([rx * z, ry * z, rz * z], axis=-1)
-
-
 def _skew_sum(Xw: np.ndarray) -> np.ndarray:
     """sum_n [x_n]_x for the rows of Xw (the cross-product matrix is linear in x)."""
     x, y, z = Xw.sum(axis=0)
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-
-
-def _to_chunk(T: np.ndarray, X: np.ndarray) -> np.ndarray:
-    return (X @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)).astype(np.float32)
 
 
 class RgbdFlowPredictor:
@@ -229,15 +293,7 @@ class RgbdFlowPredictor:
     # ------------------------------------------------------------------ public API
 
     def predict(self, chunk: ChunkInput, pairs: list[tuple[int, int]]) -> ChunkPrediction:
-        self._check(chunk)
-        prev = cv2.getNumThreads()
-        if self.num_threads is not None:
-            cv2.setNumThreads(int(self.num_threads))
-        try:
-            return self._predict(chunk, pairs)[0]
-        finally:
-            if self.num_threads is not None:
-                cv2.setNumThreads(prev)
+        return self.analyse(chunk, pairs)[0]
 
     def analyse(self, chunk: ChunkInput, pairs: list[tuple[int, int]] | None = None
                 ) -> tuple[ChunkPrediction, RgbdFlowState]:
@@ -245,7 +301,14 @@ class RgbdFlowPredictor:
         self._check(chunk)
         if pairs is None:
             pairs = [(int(f), int(f)) for f in chunk.frames]
-        return self._predict(chunk, pairs)
+        prev = cv2.getNumThreads()
+        if self.num_threads is not None:
+            cv2.setNumThreads(int(self.num_threads))
+        try:
+            return self._predict(chunk, pairs)
+        finally:
+            if self.num_threads is not None:
+                cv2.setNumThreads(prev)
 
     # ------------------------------------------------------------------ steps
 
@@ -256,6 +319,10 @@ class RgbdFlowPredictor:
         if chunk.K is None:
             raise InputError(f"chunk {chunk.chunk} of {chunk.source_path} has no intrinsics: rgbd-flow needs a "
                              "calibration topic; pass --calibration-topic or use a monocular predictor")
+        K = np.asarray(chunk.K)
+        if K.shape != (chunk.rgb.shape[0], 3, 3) or not np.allclose(K[:, 2], [0.0, 0.0, 1.0]):
+            raise InputError(f"chunk {chunk.chunk}: intrinsics must be (S, 3, 3) pinhole matrices with last row "
+                             f"[0, 0, 1], got shape {K.shape}; check the calibration topic")
         if chunk.depth_m.shape != chunk.rgb.shape[:3]:
             raise InputError(f"chunk {chunk.chunk}: depth {chunk.depth_m.shape} does not match images "
                              f"{chunk.rgb.shape[:3]}; pass --depth-topic with depth aligned to the colour camera")
@@ -264,80 +331,99 @@ class RgbdFlowPredictor:
         p = self.p
         rgb = chunk.rgb
         S, H, W = rgb.shape[:3]
+        K = np.asarray(chunk.K, np.float64)
         raw = np.nan_to_num(np.asarray(chunk.depth_m, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
         measured = raw >= max(p.min_depth_m, 1e-6)
         depth_ok = measured & (raw <= p.max_depth_m)
         fallback = float(np.median(raw[depth_ok])) if depth_ok.any() else 1.0
+        gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
         depth = np.empty((S, H, W), np.float32)
         edge = np.empty((S, H, W), bool)
+        cams = np.empty((S, 3, H, W), np.float32)
+        normals = np.empty((S, 3, H, W), np.float32)
         for j in range(S):
-            d = np.minimum(raw[j], p.max_depth_m)
-            depth[j] = _fill_nearest(d, measured[j], fallback)
+            depth[j] = _fill_nearest(np.minimum(raw[j], p.max_depth_m), measured[j], fallback)
             edge[j] = _edges(depth[j], p.edge_threshold_rel)
-        K = np.asarray(chunk.K, np.float64)
-        gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-        rays = [_lift(np.ones((H, W), np.float32), gx, gy, np.linalg.inv(K[j]).astype(np.float32)) for j in range(S)]
-
-        fwd, bwd = [], []
-        if S > 1:
-            dis = cv2.DISOpticalFlow_create(_PRESETS[p.dis_preset])
-            grey = [cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in rgb]
-            for j in range(S - 1):
-                F = dis.calc(grey[j], grey[j + 1], None)
-                B = dis.calc(grey[j + 1], grey[j], None)
-                fwd.append(self._fb_map(F, B, gx, gy))
-                bwd.append(self._fb_map(B, F, gx, gy))
+            cams[j] = _lift(depth[j], gx, gy, np.linalg.inv(K[j]))
+            normals[j] = _normals(cams[j], depth_ok[j] & ~edge[j], p.normal_step_px)
         return RgbdFlowState(T_chunk_cam=np.tile(np.eye(4), (S, 1, 1)), depth=depth, depth_ok=depth_ok, edge=edge,
-                             fwd=fwd, bwd=bwd, matches=np.zeros(max(S - 1, 0), int),
-                             inliers=np.zeros(max(S - 1, 0), int), rays=rays)
+                             cams=cams, normals=normals, matches=np.zeros(max(S - 1, 0), int),
+                             inliers=np.zeros(max(S - 1, 0), int))
 
-    @staticmethod
-    def _fb_map(F: np.ndarray, B: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
-        """[dx, dy, |F(x) + B(x + F(x))|] with error _BIG where x + F(x) leaves the image."""
+    def _flows(self, rgb: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """The forward and backward [dx, dy, fb error] maps of every consecutive pair, in order."""
+        S, H, W = rgb.shape[:3]
+        if S < 2:
+            return
+        gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+        grey = [cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in rgb]
+        dis = cv2.DISOpticalFlow_create(_PRESETS[self.p.dis_preset])
+        for j in range(S - 1):
+            F = dis.calc(grey[j], grey[j + 1], None)
+            B = dis.calc(grey[j + 1], grey[j], None)
+            yield self._fb_map(F, B, gx, gy), self._fb_map(B, F, gx, gy)
+
+    def _fb_map(self, F: np.ndarray, B: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+        """[dx, dy, e] with e = |F(x) + B(x + F(x))| / (fb_threshold_px + fb_threshold_rel |F(x)|), so a vector
+        is consistent when e < 1; e = _BIG where x + F(x) leaves the image."""
+        p = self.p
         H, W = gx.shape
-        x1, y1 = gx + F[..., 0], gy + F[..., 1]
+        fx, fy = cv2.split(F)
+        x1, y1 = gx + fx, gy + fy
         Bs = cv2.remap(B, x1, y1, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        err = np.hypot(F[..., 0] + Bs[..., 0], F[..., 1] + Bs[..., 1])
-        inside = (x1 >= 0) & (x1 <= W - 1) & (y1 >= 0) & (y1 <= H - 1)
-        err = np.where(inside, err, _BIG)
-        return np.dstack([F, err]).astype(np.float32)
+        bx, by = cv2.split(Bs)
+        # np.hypot, not cv2.magnitude: the latter's result depends on the buffers' memory alignment (last bit)
+        err = np.hypot(fx + bx, fy + by)
+        err /= p.fb_threshold_px + p.fb_threshold_rel * np.hypot(fx, fy)
+        err[(x1 < 0) | (x1 > W - 1) | (y1 < 0) | (y1 > H - 1)] = _BIG
+        return cv2.merge([fx, fy, err])
 
-    def _ego_motion(self, st: RgbdFlowState, chunk: ChunkInput) -> None:
+    # ------------------------------------------------------------------ ego-motion
+
+    def _ego_motion(self, st: RgbdFlowState, chunk: ChunkInput,
+                    flows: Iterator[tuple[np.ndarray, np.ndarray]]) -> None:
+        """Camera motion of every consecutive pair (collecting its flows into ``st``), chained into poses."""
         p = self.p
         S, H, W = st.depth.shape
         K = np.asarray(chunk.K, np.float64)
         rng = np.random.default_rng([p.seed, int(chunk.chunk), 0x52474244])
         gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
         usable = st.depth_ok & ~st.edge
-        cams = [st.depth[j][..., None] * st.rays[j] for j in range(S)]  # camera-frame points (H, W, 3)
+        flat = st.cams.reshape(S, 3, -1)
         prev_T = np.eye(4)
         for j in range(S - 1):
-            fm = st.fwd[j]
-            x1, y1 = gx + fm[..., 0], gy + fm[..., 1]
-            cand = (fm[..., 2] < p.fb_threshold_px) & usable[j]
+            fwd, bwd = next(flows)
+            st.fwd.append(fwd)
+            st.bwd.append(bwd)
+            fm = fwd
+            x1, y1 = (gx + fm[..., 0]).ravel(), (gy + fm[..., 1]).ravel()
+            cand = (fm[..., 2] < 1.0) & usable[j]
             xi = np.clip(np.rint(x1), 0, W - 1).astype(np.intp)
             yi = np.clip(np.rint(y1), 0, H - 1).astype(np.intp)
-            cand &= usable[j + 1][yi, xi]
+            cand &= usable[j + 1].ravel()[yi * W + xi].reshape(H, W)
             idx = np.flatnonzero(cand)
             st.matches[j] = idx.size
             T_rel = None
             if idx.size >= p.min_matches:
-                sub = np.sort(rng.choice(idx, p.ransac_samples, replace=False)) if idx.size > p.ransac_samples else idx
-                X = cams[j].reshape(-1, 3)[sub].astype(np.float64)
-                Y = self._flow_targets(st.depth[j + 1], x1.ravel()[sub], y1.ravel()[sub], K[j + 1])
+                sub = rng.choice(idx, p.ransac_samples, replace=False) if idx.size > p.ransac_samples else idx
+                X = flat[j][:, sub].T.astype(np.float64)
+                Y = self._flow_targets(st.depth[j + 1], x1[sub], y1[sub], K[j + 1])
                 T_rel, inl = self._ransac(X, Y, X[:, 2], rng, prev_T)
                 st.inliers[j] = int(inl.sum())
                 if T_rel is not None and p.icp_iterations > 0:
-                    # geometric refinement on pixels whose flow agrees with the RANSAC motion (static)
-                    Xa = cams[j].reshape(-1, 3)[idx].astype(np.float64)
-                    Ya = self._flow_targets(st.depth[j + 1], x1.ravel()[idx], y1.ravel()[idx], K[j + 1])
+                    # geometric refinement on pixels whose flow agrees with the RANSAC motion (static);
+                    # random order, so the first icp_samples of them cover the image
+                    pool = rng.permutation(idx) if idx.size <= 2 * p.icp_samples else \
+                        rng.choice(idx, 2 * p.icp_samples, replace=False)
+                    Xa = flat[j][:, pool].T.astype(np.float64)
+                    Ya = self._flow_targets(st.depth[j + 1], x1[pool], y1[pool], K[j + 1])
                     r = Xa @ T_rel[:3, :3].T + T_rel[:3, 3] - Ya
-                    static = np.einsum("ni,ni->n", r, r) < (p.ransac_threshold_rel * Xa[:, 2]) ** 2
-                    pick = np.flatnonzero(static)
-                    if pick.size > p.icp_samples:
-                        pick = np.sort(rng.choice(pick, p.icp_samples, replace=False))
+                    static = (r * r).sum(axis=1) < (p.ransac_threshold_rel * Xa[:, 2]) ** 2
+                    pick = np.flatnonzero(static)[:p.icp_samples]
                     if pick.size >= p.min_matches:
-                        T_rel = self._refine(T_rel, Xa[pick], Ya[pick], cams[j + 1], usable[j + 1], K[j + 1])
+                        mag = np.hypot(fm[..., 0], fm[..., 1]).ravel()[pool[pick]]
+                        T_rel = self._refine(T_rel, Xa[pick], Ya[pick], mag, st.cams[j + 1], st.normals[j + 1],
+                                             K[j + 1])
             if T_rel is None:
                 T_rel = prev_T  # constant-velocity fall-back (identity at the first step)
             prev_T = T_rel
@@ -345,83 +431,17 @@ class RgbdFlowPredictor:
 
     @staticmethod
     def _flow_targets(depth1: np.ndarray, x: np.ndarray, y: np.ndarray, K1: np.ndarray) -> np.ndarray:
-        """Camera points of frame j+1 at the flow end points (bilinear depth: callers exclude depth edges)."""
+        """(n, 3) camera points of frame j+1 at the flow end points (bilinear depth: callers exclude edges)."""
         H, W = depth1.shape
         xc = np.clip(x.astype(np.float64), 0, W - 1)
         yc = np.clip(y.astype(np.float64), 0, H - 1)
-        x0 = np.minimum(xc.astype(np.intp), W - 2) if W > 1 else np.zeros(xc.shape, np.intp)
-        y0 = np.minimum(yc.astype(np.intp), H - 2) if H > 1 else np.zeros(yc.shape, np.intp)
+        x0 = np.minimum(xc.astype(np.intp), max(W - 2, 0))
+        y0 = np.minimum(yc.astype(np.intp), max(H - 2, 0))
         ax, ay = xc - x0, yc - y0
         x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
         z = ((1 - ay) * ((1 - ax) * depth1[y0, x0] + ax * depth1[y0, x1])
              + ay * ((1 - ax) * depth1[y1, x0] + ax * depth1[y1, x1]))
-        return _lift(z, x.astype(np.float64), y.astype(np.float64), np.linalg.inv(K1))
-
-    def _refine(self, T: np.ndarray, X: np.ndarray, Y: np.ndarray, cam1: np.ndarray, usable1: np.ndarray,
-                K1: np.ndarray) -> np.ndarray:
-        """Gauss-Newton on point-to-plane ICP (projective association into frame j+1) + flow matches X -> Y.
-
-        Residuals are normalised by ``icp_sigma_rel`` x depth (geometry) and by the flow's ``flow_sigma_px``
-        at that depth (flow), with a Huber kernel at ``huber_k`` sigmas. The flow term holds directions the
-        geometry leaves free (e.g. translation along a corridor); the geometric term is immune to flow bias.
-        """
-        p = self.p
-        H, W = usable1.shape
-        f = 0.5 * (K1[0, 0] + K1[1, 1])
-        sig_f = X[:, 2] * p.flow_sigma_px / f
-        T = T.copy()
-        for _ in range(p.icp_iterations):
-            R, t = T[:3, :3], T[:3, 3]
-            Xp = X @ R.T + t
-            # --- geometric term
-            zp = np.maximum(Xp[:, 2], 1e-6)
-            u = (K1[0, 0] * Xp[:, 0] + K1[0, 1] * Xp[:, 1]) / zp + K1[0, 2]
-            v = K1[1, 1] * Xp[:, 1] / zp + K1[1, 2]
-            ui, vi = np.rint(u).astype(np.intp), np.rint(v).astype(np.intp)
-            ok = (Xp[:, 2] > 1e-6) & (ui >= 1) & (ui < W - 1) & (vi >= 1) & (vi < H - 1)
-            ui, vi = np.where(ok, ui, 1), np.where(ok, vi, 1)
-            ok &= usable1[vi, ui] & usable1[vi, ui - 1] & usable1[vi, ui + 1] & usable1[vi - 1, ui] & usable1[vi + 1, ui]
-            Q = cam1[vi, ui].astype(np.float64)
-            n = np.cross(cam1[vi, ui + 1] - cam1[vi, ui - 1], cam1[vi + 1, ui] - cam1[vi - 1, ui]).astype(np.float64)
-            nn = np.linalg.norm(n, axis=1)
-            ok &= nn > 0
-            n /= np.maximum(nn, 1e-30)[:, None]
-            rg = np.einsum("ni,ni->n", n, Xp - Q)
-            sig_g = p.icp_sigma_rel * zp
-            ok &= np.abs(rg) < p.icp_assoc_rel * zp
-            A = np.zeros((6, 6))
-            b = np.zeros(6)
-            if ok.sum() >= 6:
-                Jg = np.hstack([n[ok], np.cross(Xp[ok], n[ok])])           # d r / d (v, w), X' += v + w x X'
-                e = rg[ok] / sig_g[ok]
-                w = np.minimum(1.0, p.huber_k / np.maximum(np.abs(e), 1e-12)) / sig_g[ok] ** 2
-                A += Jg.T @ (Jg * w[:, None])
-                b += Jg.T @ (w * rg[ok])
-            # --- flow term (3 residuals per match)
-            rf = Xp - Y
-            ef = np.linalg.norm(rf, axis=1) / sig_f
-            wf = np.minimum(1.0, p.huber_k / np.maximum(ef, 1e-12)) / sig_f ** 2
-            # J of (X' - Y) wrt (v, w): [I, -[X']x]
-            sw = wf.sum()
-            A[:3, :3] += sw * np.eye(3)
-            Xw = Xp * wf[:, None]
-            C = _skew_sum(Xw)                                  # sum w [X']x
-            A[:3, 3:] -= C
-            A[3:, :3] += C
-            A[3:, 3:] += (Xw * Xp).sum() * np.eye(3) - Xp.T @ Xw  # sum w ([X']x)^T [X']x
-            b[:3] += (wf[:, None] * rf).sum(axis=0)
-            b[3:] += np.cross(Xp, rf * wf[:, None]).sum(axis=0)
-            try:
-                xi = -np.linalg.solve(A, b)
-            except np.linalg.LinAlgError:
-                break
-            dT = np.eye(4)
-            dT[:3, :3] = cv2.Rodrigues(xi[3:].reshape(3, 1))[0]
-            dT[:3, 3] = xi[:3]
-            T = dT @ T
-            if np.linalg.norm(xi[3:]) < 1e-7 and np.linalg.norm(xi[:3]) < 1e-7 * max(float(np.median(X[:, 2])), 1.0):
-                break
-        return T
+        return _lift(z, x.astype(np.float64), y.astype(np.float64), np.linalg.inv(K1)).T
 
     def _ransac(self, X: np.ndarray, Y: np.ndarray, z: np.ndarray, rng: np.random.Generator,
                 prior: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
@@ -434,37 +454,109 @@ class RgbdFlowPredictor:
         # candidates: the hypotheses plus the previous step's motion (constant velocity)
         R = np.concatenate([R, prior[None, :3, :3]])
         t = np.concatenate([t, prior[None, :3, 3]])
-        thr = p.ransac_threshold_rel * z                                   # (n,)
-        res = np.einsum("mij,nj->mni", R, X) + t[:, None, :] - Y[None]     # (M+1, n, 3)
-        r2 = np.einsum("mni,mni->mn", res, res)
-        # MSAC score: truncated squared relative residual
-        score = np.minimum(r2 / (thr * thr)[None], 1.0).sum(axis=1)
+        thr2 = (p.ransac_threshold_rel * z) ** 2                           # (n,)
+        # MSAC score (truncated squared relative residual) on a random subset of the matches
+        m = min(n, p.ransac_score_points)
+        sc = rng.choice(n, m, replace=False) if m < n else np.arange(n)
+        Xs, Ys = X[sc].astype(np.float32), Y[sc].astype(np.float32)
+        res = np.matmul(Xs[None], R.transpose(0, 2, 1).astype(np.float32))
+        res += (t[:, None, :] - Ys[None]).astype(np.float32)
+        r2 = (res * res).sum(axis=2)
+        score = np.minimum(r2 / thr2[None, sc].astype(np.float32), 1.0).sum(axis=1)
         best = int(np.argmin(score))
         Rb, tb = R[best], t[best]
-        inl = np.einsum("ij,nj->ni", Rb, X) + tb - Y
-        inl = np.einsum("ni,ni->n", inl, inl) < thr * thr
+        r = X @ Rb.T + tb - Y
+        inl = (r * r).sum(axis=1) < thr2
         if inl.sum() < max(p.min_matches, 3):
             return None, inl
         w = 1.0 / (z * z)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = Rb, tb
-        for _ in range(max(p.refine_iterations, 1)):
+        for _ in range(p.refine_iterations):
             try:
                 sim = umeyama_sim3(X[inl], Y[inl], w[inl], with_scale=False)
             except ValueError:
                 break
             T[:3, :3], T[:3, 3] = sim.R, sim.t
             r = X @ sim.R.T + sim.t - Y
-            new = np.einsum("ni,ni->n", r, r) < thr * thr
+            new = (r * r).sum(axis=1) < thr2
             if new.sum() < max(p.min_matches, 3) or np.array_equal(new, inl):
                 break
             inl = new
         return T, inl
 
+    def _refine(self, T: np.ndarray, X: np.ndarray, Y: np.ndarray, mag: np.ndarray, cam1: np.ndarray,
+                normals1: np.ndarray, K1: np.ndarray) -> np.ndarray:
+        """Gauss-Newton on point-to-plane ICP (projective association into frame j+1) + flow matches X -> Y.
+
+        Residuals are normalised by ``icp_sigma_rel`` x depth (geometry) and by the expected flow error
+        ``flow_sigma_px + flow_sigma_rel |flow|`` (``mag``) at that depth (flow), with a Huber kernel at
+        ``huber_k`` sigmas. The flow term holds directions the geometry leaves free (e.g. translation along a
+        corridor); the geometric term is immune to flow bias (aperture problem, aliased textures).
+        """
+        p = self.p
+        H, W = cam1.shape[1:]
+        f = 0.5 * (K1[0, 0] + K1[1, 1])
+        sig_f = X[:, 2] * (p.flow_sigma_px + p.flow_sigma_rel * mag) / f
+        C1 = cam1.reshape(3, -1)
+        N1 = normals1.reshape(3, -1)
+        T = T.copy()
+        for _ in range(p.icp_iterations):
+            R, t = T[:3, :3], T[:3, 3]
+            Xp = X @ R.T + t
+            A = np.zeros((6, 6))
+            b = np.zeros(6)
+            # --- geometric term: point-to-plane against the surface seen at the projected pixel
+            zp = np.maximum(Xp[:, 2], 1e-6)
+            u = (K1[0, 0] * Xp[:, 0] + K1[0, 1] * Xp[:, 1]) / zp + K1[0, 2]
+            v = K1[1, 1] * Xp[:, 1] / zp + K1[1, 2]
+            ui, vi = np.rint(u).astype(np.intp), np.rint(v).astype(np.intp)
+            ok = (Xp[:, 2] > 1e-6) & (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+            k = np.where(ok, vi * W + ui, 0)
+            Q = C1[:, k].T.astype(np.float64)
+            n = N1[:, k].T.astype(np.float64)
+            ok &= (n * n).sum(axis=1) > 0.5
+            rg = (n * (Xp - Q)).sum(axis=1)
+            ok &= np.abs(rg) < p.icp_assoc_rel * zp
+            if ok.sum() >= 6:
+                sig_g = p.icp_sigma_rel * zp[ok]
+                Jg = np.hstack([n[ok], np.cross(Xp[ok], n[ok])])           # d r / d (v, w), X' += v + w x X'
+                e = rg[ok] / sig_g
+                w = np.minimum(1.0, p.huber_k / np.maximum(np.abs(e), 1e-12)) / sig_g ** 2
+                A += Jg.T @ (Jg * w[:, None])
+                b += Jg.T @ (w * rg[ok])
+            # --- flow term: 3 residuals per match, J of (X' - Y) wrt (v, w) is [I, -[X']x]
+            rf = Xp - Y
+            ef = np.sqrt((rf * rf).sum(axis=1)) / sig_f
+            wf = np.minimum(1.0, p.huber_k / np.maximum(ef, 1e-12)) / sig_f ** 2
+            Xw = Xp * wf[:, None]
+            C = _skew_sum(Xw)                                              # sum w [X']x
+            A[:3, :3] += wf.sum() * np.eye(3)
+            A[:3, 3:] -= C
+            A[3:, :3] += C
+            A[3:, 3:] += (Xw * Xp).sum() * np.eye(3) - Xp.T @ Xw             # sum w [X']x^T [X']x
+            b[:3] += (wf[:, None] * rf).sum(axis=0)
+            b[3:] += np.cross(Xp, rf * wf[:, None]).sum(axis=0)
+            try:
+                xi = -np.linalg.solve(A, b)
+            except np.linalg.LinAlgError:
+                break
+            if not np.all(np.isfinite(xi)):
+                break
+            dT = np.eye(4)
+            dT[:3, :3] = cv2.Rodrigues(xi[3:].reshape(3, 1))[0]
+            dT[:3, 3] = xi[:3]
+            T = dT @ T
+            if np.linalg.norm(xi[3:]) < 1e-7 and np.linalg.norm(xi[:3]) < 1e-7 * max(float(np.median(X[:, 2])), 1.0):
+                break
+        return T
+
+    # ------------------------------------------------------------------ tracks and point maps
+
     def _predict(self, chunk: ChunkInput, pairs: list[tuple[int, int]]) -> tuple[ChunkPrediction, RgbdFlowState]:
         p = self.p
         st = self._prepare(chunk)
-        self._ego_motion(st, chunk)
+        self._ego_motion(st, chunk, self._flows(chunk.rgb))
         S, H, W = st.depth.shape
         pos = {int(f): j for j, f in enumerate(chunk.frames)}
         local = []
@@ -475,79 +567,121 @@ class RgbdFlowPredictor:
             local.append((pos[i], pos[t]))
         targets: dict[int, set[int]] = {}
         for i, t in local:
-            targets.setdefault(i, set()).add(t)
+            if i != t:
+                targets.setdefault(i, set()).add(t)
         T = st.T_chunk_cam
+        T_cam_chunk = np.linalg.inv(T)
         K = np.asarray(chunk.K, np.float64)
-
-        # own-time points of every frame (needed for the fall-back and the residuals)
-        own = [_to_chunk(T[j], st.depth[j][..., None] * st.rays[j]) for j in range(S)]
+        Kinv = np.linalg.inv(K)
         gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
         usable = st.depth_ok & ~st.edge
         st.dynamic = np.zeros((S, H, W), bool)
         st.residual = np.zeros((S, H, W), np.float32)
+        st.residual_known = np.zeros((S, H, W), bool)
 
-        def sample_target(tr: _Track, jt: int):
-            """Chunk-frame point at the track's end, its validity, and whether it sits on a depth edge."""
-            xi = np.rint(tr.x).astype(np.intp)
-            yi = np.rint(tr.y).astype(np.intp)
-            inside = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
-            xi, yi = np.clip(xi, 0, W - 1), np.clip(yi, 0, H - 1)
-            ok = tr.ok & inside & st.depth_ok[jt][yi, xi]
-            z = st.depth[jt][yi, xi]
-            X = _to_chunk(T[jt], _lift(z, tr.x, tr.y, np.linalg.inv(K[jt]).astype(np.float32)))
-            return X, ok, st.edge[jt][yi, xi]
+        # what a track's end samples, packed for one nearest-neighbour remap per evaluation:
+        # [signed depth (0: invalid, < 0: on a depth edge), normal x, y, z]
+        probe, zprobe = [], []
+        for j in range(S):
+            zprobe.append(np.where(st.depth_ok[j], st.depth[j], 0.0).astype(np.float32))
+            zs = np.where(st.edge[j], -zprobe[j], zprobe[j])
+            probe.append(cv2.merge([zs.astype(np.float32), st.normals[j][0], st.normals[j][1], st.normals[j][2]]))
 
-        results: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        def track_end(tr: _Track, jt: int):
+            """At the track's end in frame jt: depth (H, W), ray planes (2, H, W) with z = 1, validity,
+            depth-edge flag, normal planes (3, H, W)."""
+            s = cv2.remap(probe[jt], tr.x, tr.y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            zs = s[..., 0]
+            k = Kinv[jt].astype(np.float32)
+            ray = np.empty((2, H, W), np.float32)
+            np.add(k[0, 0] * tr.x + k[0, 1] * tr.y, k[0, 2], out=ray[0])
+            np.add(k[1, 1] * tr.y, k[1, 2], out=ray[1])
+            if k[1, 0] != 0:
+                ray[1] += k[1, 0] * tr.x
+            return np.abs(zs), ray, tr.ok & (zs != 0), zs < 0, s[..., 1:].transpose(2, 0, 1)
+
+        def lift(z: np.ndarray, ray: np.ndarray) -> np.ndarray:
+            return np.stack([ray[0] * z, ray[1] * z, z])
+
+        def residual(i: int, jt: int, z: np.ndarray, ray: np.ndarray, ok: np.ndarray, n: np.ndarray) -> np.ndarray:
+            """Relative 3D distance between the tracked point z * ray and the static prediction Xs (source i's
+            own point seen from camera jt). Its along-ray part is measured point-to-plane against the surface at
+            the track's end, so tracks sliding along a slanted surface (sub-pixel drift) are not motion; the
+            lateral part is Xs's distance from the tracked pixel's ray at Xs's depth (reprojection error)."""
+            Xs = _transform(T_cam_chunk[jt] @ T[i], st.cams[i])
+            d2 = Xs[2] - z
+            along = np.where((n[0] * n[0] + n[1] * n[1] + n[2] * n[2]) > 0.5,
+                             n[0] * (Xs[0] - ray[0] * z) + n[1] * (Xs[1] - ray[1] * z) + n[2] * d2, d2)
+            l0 = Xs[0] - ray[0] * Xs[2]
+            l1 = Xs[1] - ray[1] * Xs[2]
+            r = np.sqrt(along * along + l0 * l0 + l1 * l1) / st.depth[i]
+            return np.where(ok & st.depth_ok[i] & (Xs[2] > 1e-6), r, 0.0).astype(np.float32)
+
+        results: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        b = p.dynamic_baseline
         for i in range(S):
-            tgts = {t for t in targets.get(i, ()) if t != i}
-            b = p.dynamic_baseline
-            jd = i + b if i + b < S else max(i - b, 0)
-            if S > 1 and jd == i:
-                jd = i + 1 if i + 1 < S else i - 1
-            want = tgts | ({jd} if jd != i else set())
-            if not want:
-                continue
+            tgts = targets.get(i, set())
+            # dynamic test: dynamic_baseline frames ahead (behind near the chunk end); the first step in that
+            # direction fills in pixels whose longer track is lost
+            dyn_at: list[int] = []
+            if S > 1:
+                jd = i + b if i + b < S else max(i - b, 0)
+                if jd == i:
+                    jd = i + 1 if i + 1 < S else i - 1
+                step1 = i + (1 if jd > i else -1)
+                dyn_at = [step1] + ([jd] if jd != step1 else [])
+            want = tgts | set(dyn_at)
             for direction in (1, -1):
                 dest = sorted((t for t in want if (t - i) * direction > 0), key=lambda t: abs(t - i))
                 if not dest:
                     continue
-                tr = _Track(gx, gy, i)
+                tr = _Track(gx, gy, zprobe[i])
                 j = i
                 for t in dest:
                     while j != t:
                         fmap = st.fwd[j] if direction > 0 else st.bwd[j - 1]
+                        tr.step(fmap, zprobe[j + direction], T_cam_chunk[j + direction] @ T[j], Kinv[j],
+                                p.track_jump_rel)
                         j += direction
-                        tr.step(fmap, p.fb_threshold_px, j)
-                    X, ok, edge_t = sample_target(tr, t)
-                    resid = np.linalg.norm(X - own[i], axis=-1) / np.maximum(st.depth[i], 1e-6)
-                    resid = np.where(ok & st.depth_ok[i], resid, 0.0).astype(np.float32)
-                    if t == jd:
-                        st.residual[i] = resid
-                        st.dynamic[i] = (resid > p.dynamic_threshold_rel) & usable[i] & ~edge_t
+                    z, ray, ok, edge_t, n = track_end(tr, t)
+                    if t in dyn_at:  # nearer target first; the longer baseline overrides where it is known
+                        r = residual(i, t, z, ray, ok, n)
+                        known = ok & st.depth_ok[i]
+                        st.residual[i] = np.where(known, r, st.residual[i])
+                        st.dynamic[i] = np.where(known, (r > p.dynamic_threshold_rel) & usable[i] & ~edge_t,
+                                                 st.dynamic[i])
+                        st.residual_known[i] |= known
                     if t in tgts:
-                        results[(i, t)] = (X, ok, edge_t, tr.err.copy(), resid)
+                        results[(i, t)] = (_transform(T[t], lift(z, ray)), ok, edge_t, tr.err.copy())
 
         points, confidence = {}, {}
-        cap = 4.0
+        f32 = np.float32
+        own: dict[int, np.ndarray] = {}
+        bases: dict[int, np.ndarray] = {}
         for (i, t), (gi, gt_) in zip(pairs, local):
-            dyn = st.dynamic[gi]
+            if gi not in own:
+                own[gi] = _transform(T[gi], st.cams[gi])
+                # per source pixel: x = conf_base - residual penalty - dynamic penalty (float32 throughout)
+                r = np.minimum(st.residual[gi] * f32(1.0 / p.dynamic_threshold_rel), f32(4.0))
+                bases[gi] = f32(p.conf_base) - f32(p.conf_residual_scale) * r - np.where(
+                    st.dynamic[gi], f32(p.conf_dynamic_penalty), f32(0.0))
+            base = bases[gi]
+            src_ok = st.depth_ok[gi]
             if gi == gt_:
-                x = np.full((H, W), p.conf_base, np.float32)
-                x -= p.conf_residual_scale * np.minimum(st.residual[gi] / p.dynamic_threshold_rel, cap)
-                x -= p.conf_dynamic_penalty * dyn + p.conf_edge_penalty * st.edge[gi]
-                x = np.where(st.depth_ok[gi], x, p.conf_invalid)
+                x = np.where(src_ok, base - np.where(st.edge[gi], f32(p.conf_edge_penalty), f32(0.0)),
+                             f32(p.conf_invalid))
                 P = own[gi]
             else:
-                X, ok, edge_t, err, resid = results[(gi, gt_)]
-                x = (p.conf_base - p.conf_fb_scale * err - p.conf_track_scale * abs(gt_ - gi)
-                     - p.conf_residual_scale * np.minimum(resid / p.dynamic_threshold_rel, cap)
-                     - p.conf_dynamic_penalty * dyn - p.conf_edge_penalty * (edge_t | st.edge[gi]))
-                # tracked but no measured depth at the source: as uncertain as a lost track
-                x = np.where(st.depth_ok[gi], x, np.minimum(x, p.conf_lost))
-                lost = np.where(st.depth_ok[gi], p.conf_lost - p.conf_dynamic_penalty * dyn, p.conf_invalid)
-                x = np.where(ok, x, np.minimum(lost, x))
-                P = np.where(ok[..., None], X, own[gi])
-            points[(i, t)] = np.ascontiguousarray(P, np.float32)
-            confidence[(i, t)] = (1.0 + np.exp(np.clip(x, -20.0, 20.0))).astype(np.float32)
+                X, ok, edge_t, err = results[(gi, gt_)]
+                x = base - f32(p.conf_fb_scale) * err - f32(p.conf_track_scale * abs(gt_ - gi))
+                x -= np.where(edge_t | st.edge[gi], f32(p.conf_edge_penalty), f32(0.0))
+                # lost tracks: the static fall-back, at conf_lost (less on dynamic pixels, conf_invalid without
+                # source depth); tracked without source depth: no better than a lost track
+                lost = np.where(src_ok, f32(p.conf_lost) - np.where(st.dynamic[gi], f32(p.conf_dynamic_penalty),
+                                                                        f32(0.0)), f32(p.conf_invalid))
+                x = np.where(ok & src_ok, x, np.minimum(x, np.where(ok, f32(p.conf_lost), lost)))
+                P = np.where(ok[None], X, own[gi])
+            points[(i, t)] = cv2.merge([P[0], P[1], P[2]])
+            confidence[(i, t)] = f32(1.0) + np.exp(np.clip(x, f32(-20.0), f32(20.0)))
         pred = ChunkPrediction(T_chunk_cam=T.copy(), K=K.copy(), points=points, confidence=confidence)
         return pred, st

@@ -8,9 +8,12 @@ A :class:`Scene` is a camera (intrinsics ``K``, per-frame pose ``T_world_cam``) 
   textured room, seen by an orbiting camera (spirit of Kubric MOVi-F/G). A small vectorised rigid-body simulation:
   gravity, floor contact with restitution, Coulomb-like sliding friction, rolling spheres, boxes settling flat,
   sphere-approximated object collisions, and periodic kicks so long videos keep moving.
-- ``odyssey``: a long camera loop through a furnished room with articulated walkers (torso, head and four limbs,
-  one object each), deforming ellipsoids (time-varying anisotropic scale), a fly orbiting a pillar (in and out of
-  occlusion), a drone and a sliding crate (spirit of PointOdyssey).
+- ``odyssey``: a long camera loop through a furnished room around a crowd (spirit of PointOdyssey): 6-8
+  articulated walkers (torso, head and four limbs, one object each; a slow stroller, a runner, some children),
+  two squashing-and-stretching crawlers and a hopping blob, simulated as agents that walk goal to goal, stop and
+  go, avoid each other and the camera, and crowd in front of it so that ~25-35% of the pixels are dynamic (and
+  >~40% static in every frame); plus a fly orbiting a pillar (in and out of occlusion), two balloons drifting
+  slowly and breathing, a breathing jelly, a drone and a sliding crate.
 - ``driving``: a camera driving forward along a street between facades, with a road, sidewalks, parked cars and
   moving vehicles in both directions under a far sky box (spirit of Waymo).
 
@@ -335,7 +338,7 @@ def _kubric(frames: int, seed: int, width: int, height: int) -> Scene:
 # ---------------------------------------------------------------------------------------------------- odyssey
 _ODY_WALK = np.array([3.2, 2.55])  # walking agents keep inside this ellipse (inside the camera loop) ...
 _ODY_HUB = 0.8                     # ... and outside this disc around the pillar
-_ODY_CAM_CLEAR = 0.9               # soft clearance (m) agents keep from the camera, on top of their own radius
+_ODY_CAM_CLEAR = 0.9               # soft clearance (m) agents keep from the camera, beyond their own radius
 
 
 def _ody_clamp(p: np.ndarray, margin: float) -> np.ndarray:
@@ -362,101 +365,122 @@ def _ody_goal(rng: np.random.Generator, cam_xy: np.ndarray, fwd_xy: np.ndarray, 
 def _crowd(rng: np.random.Generator, t: np.ndarray, cam_xy: np.ndarray, cam_fwd: np.ndarray, radius: np.ndarray,
            v_pref: np.ndarray, pause_p: np.ndarray, size_wh: np.ndarray, tan_half_fov: tuple[float, float],
            coverage: float, substeps: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Walk n disc agents on the floor, goal to goal, with pauses, avoiding each other, the hub and the camera.
+    """Walk n disc agents (``radius`` (n,)) on the floor, goal to goal with pauses, around each other, the hub and
+    the camera (``cam_xy`` (F, 2) looking along the unit ``cam_fwd`` (F, 2)).
 
-    Each agent heads for a goal (in front of the camera while the others cover less than ``coverage`` of its
-    view, judged from their ``size_wh`` (n, 2) and the half field of view's tangents, else anywhere walkable) at
-    its preferred speed ``v_pref``, may pause on arrival (probability ``pause_p``, 0.6-3 s, turning towards its
-    next goal), and is pushed off the other agents, the hub, the camera (``cam_xy`` (F, 2) with view direction
-    ``cam_fwd`` (F, 2)) and the walkable ellipse's border by exponential social forces. Returns per-frame
-    positions (F, n, 2), headings (F, n) and speeds (F, n).
+    Every 1.5-4 s or on arrival an agent picks a new goal, nearby or in front of the camera, mostly the one that
+    brings the crowd's estimated share of the camera's view (each agent a half-filled ``size_wh`` (n, 2) box at
+    its depth, with the half field of view's tangents ``tan_half_fov``) closest to ``coverage``; then it may
+    pause 0.8-3.5 s (probability ``pause_p`` (n,) on arrival, half that otherwise; turning towards the goal).
+    It walks there at its preferred speed ``v_pref`` (n,) while exponential social forces push it off the other
+    agents (with a sidestep, so they pass; the faster gives way more), the hub (and around it), the camera and
+    the walkable ellipse's border; hard limits then keep bodies apart, inside the annulus and at least 0.9 m off
+    the camera. A deterministic function of ``rng``'s state. Returns per-frame positions (F, n, 2), headings
+    (F, n) and speeds (F, n).
     """
     F, n = len(t), len(radius)
     dt = float(t[1] - t[0])
     h = dt / substeps
     goal_rng = np.random.default_rng(rng.integers(2**63))
-    pos = np.zeros((n, 2))
-    for i in range(n):  # rejection-sample separated starts away from the camera (else the roomiest of 300)
-        best = -np.inf
-        for _ in range(300):
-            a = rng.uniform(0, 2 * np.pi)
-            p = _ody_clamp(np.sqrt(rng.uniform(0.2, 1.0)) * _ODY_WALK * np.array([np.cos(a), np.sin(a)]),
-                           radius[i] + 0.1)
-            room = min([np.linalg.norm(p - cam_xy[0]) - 1.5] + [np.linalg.norm(p - pos[j]) - radius[j]
-                                                                 for j in range(i)]) - radius[i]
-            if room > best:
-                best, pos[i] = room, p
-            if room > 0.2:
-                break
     heading = rng.uniform(-np.pi, np.pi, n)
-    lead = max(1, int(round(2.5 / dt)))  # aim front goals at where the camera will look in ~2.5 s
+    lead = max(1, int(round(4.0 / dt)))  # aim front goals at where the camera will look in ~4 s
 
-    def new_goal(i: int, f: int) -> np.ndarray:
-        # walk in front of the camera (where it will look in a while) while the others cover too little of its
-        # view, else anywhere; the crude estimate takes each agent's (width, height) box at its depth, half filled
-        g = min(f + lead, F - 1)
-        rel = pos - cam_xy[g]
+    def cover(xy: np.ndarray, who: np.ndarray, g: int) -> np.ndarray:
+        """Crude share of frame ``g``'s view that agents ``who`` at ``xy`` (m, 2) take: their (width, height)
+        boxes at their depth, half filled."""
+        rel = xy - cam_xy[g]
         depth = rel @ cam_fwd[g]
         lateral = np.abs(rel[:, 0] * cam_fwd[g, 1] - rel[:, 1] * cam_fwd[g, 0])
-        seen = (depth > 0.3) & (lateral < depth * tan_half_fov[0] + 0.3)
-        seen[i] = False
-        d = np.maximum(depth[seen], 0.3)
-        cover = 0.5 * np.sum(np.minimum(size_wh[seen, 0] / (2 * d * tan_half_fov[0]), 1.0)
-                             * np.minimum(size_wh[seen, 1] / (2 * d * tan_half_fov[1]), 1.0))
-        front = cover < coverage and goal_rng.uniform() < 0.9
-        return _ody_goal(goal_rng, cam_xy[g], cam_fwd[g], None if front else pos[i], radius[i] + 0.3,
-                         max(1.0, v_pref[i]))
+        d = np.maximum(depth, 0.3)
+        share = 0.5 * (np.minimum(size_wh[who, 0] / (2 * d * tan_half_fov[0]), 1.0)
+                       * np.minimum(size_wh[who, 1] / (2 * d * tan_half_fov[1]), 1.0))
+        return np.where((depth > 0.3) & (lateral < depth * tan_half_fov[0] + 0.3), share, 0.0)
 
-    goal = np.stack([new_goal(i, 0) for i in range(n)])
-    deadline = np.linalg.norm(goal - pos, axis=1) / v_pref * 1.5 + 2.0
+    # starts: of 60 candidates (half in front of the camera) clear of the camera and of the agents placed so far,
+    # mostly the one that brings the crowd's share of the first view closest to ``coverage`` (else the roomiest)
+    pos = np.zeros((n, 2))
+    for i in range(n):
+        cands = np.stack([_ody_goal(rng, cam_xy[0], cam_fwd[0], None, radius[i] + 0.1) for _ in range(30)]
+                         + [_ody_clamp(np.sqrt(rng.uniform(0.2, 1.0)) * _ODY_WALK * np.array([np.cos(a), np.sin(a)]),
+                                       radius[i] + 0.1) for a in rng.uniform(0, 2 * np.pi, 30)])
+        room = np.linalg.norm(cands - cam_xy[0], axis=1) - 1.5 - radius[i]
+        if i:
+            gaps = np.linalg.norm(cands[:, None] - pos[None, :i], axis=2) - radius[:i] - radius[i]
+            room = np.minimum(room, gaps.min(axis=1))
+        miss = np.abs(np.sum(cover(pos[:i], np.arange(i), 0)) + cover(cands, np.full(len(cands), i), 0) - coverage)
+        ok = np.flatnonzero(room > 0.2)
+        if ok.size == 0:
+            pos[i] = cands[np.argmax(room)]
+        else:
+            pos[i] = cands[ok[rng.integers(ok.size)] if rng.uniform() < 0.15 else ok[np.argmin(miss[ok])]]
+
+    def new_goal(i: int, f: int) -> np.ndarray:
+        # of two goals in front of the camera (where it will look in a while) and three nearby ones, mostly take
+        # the one that brings the crowd's share of the view closest to ``coverage``
+        g = min(f + lead, F - 1)
+        others = np.arange(n) != i
+        rest = float(np.sum(cover(goal[others], np.flatnonzero(others), g)))
+        cands = np.stack([_ody_goal(goal_rng, cam_xy[g], cam_fwd[g], None if c >= 2 else pos[i], radius[i] + 0.3,
+                                    max(1.0, v_pref[i])) for c in range(5)])
+        miss = np.abs(rest + cover(cands, np.full(5, i), g) - coverage)
+        return cands[int(goal_rng.integers(5)) if goal_rng.uniform() < 0.15 else int(np.argmin(miss))]
+
+    goal = pos.copy()
+    for i in range(n):
+        goal[i] = new_goal(i, 0)
+    deadline = goal_rng.uniform(1.0, 3.0, n)
     pause_until = np.zeros(n)
     vel = np.zeros((n, 2))
     v_max = np.maximum(1.5 * v_pref, 1.4)
-    # camera position 0.3 s ahead at every substep (agents anticipate it a little)
-    t_sub = (t[:, None] + h * np.arange(substeps)[None]).ravel() + 0.3
-    cam_sub = np.stack([np.interp(t_sub, t, cam_xy[:, 0]), np.interp(t_sub, t, cam_xy[:, 1])], -1)
+    # the camera's position 0.3 s ahead of every substep (agents anticipate it a little)
+    t_sub = (t[:, None] + h * np.arange(substeps)[None]).ravel()
+    cam_sub = np.stack([np.interp(t_sub + 0.3, t, cam_xy[:, 0]), np.interp(t_sub + 0.3, t, cam_xy[:, 1])], -1)
     out_pos, out_head, out_speed = np.empty((F, n, 2)), np.empty((F, n)), np.empty((F, n))
     eye = np.eye(n, dtype=bool)
     for step in range(F * substeps):
-        f, now = step // substeps, float(t_sub[step] - 0.3)
+        f, now = step // substeps, float(t_sub[step])
         if step % substeps == 0:
             out_pos[f], out_head[f], out_speed[f] = pos, heading, np.linalg.norm(vel, axis=1)
         to_goal = goal - pos
         dist = np.linalg.norm(to_goal, axis=1)
         for i in np.flatnonzero((dist < 0.4) | (now > deadline)):
-            if dist[i] < 0.4 and goal_rng.uniform() < pause_p[i]:
-                pause_until[i] = now + goal_rng.uniform(0.6, 3.0)
+            if goal_rng.uniform() < (pause_p[i] if dist[i] < 0.4 else 0.5 * pause_p[i]):
+                pause_until[i] = now + goal_rng.uniform(0.8, 3.5)
             goal[i] = new_goal(i, f)
-            deadline[i] = max(now, pause_until[i]) + np.linalg.norm(goal[i] - pos[i]) / v_pref[i] * 1.5 + 2.0
+            deadline[i] = max(now, pause_until[i]) + goal_rng.uniform(1.0, 3.0)  # re-plan every few seconds
         to_goal = goal - pos
         dist = np.maximum(np.linalg.norm(to_goal, axis=1), 1e-9)
         walking = now >= pause_until
         v_des = np.where(walking[:, None], to_goal / dist[:, None] * np.minimum(v_pref, 1.5 * dist)[:, None], 0.0)
-        acc = (v_des - vel) / 0.45
+        acc = (v_des - vel) / np.where(walking, 0.45, 0.15)[:, None]  # standing agents brace themselves
         # other agents
         diff = pos[:, None, :] - pos[None, :, :]
         dd = np.where(eye, np.inf, np.linalg.norm(diff, axis=2))
         gap = dd - radius[:, None] - radius[None, :]
-        mag = np.minimum(5.0 * np.exp(-gap / 0.12), 40.0)
+        v_eff = np.where(walking, v_pref, 0.1 * v_pref)  # the faster gives way more; standing agents hardly
+        yield_w = 2 * v_eff[:, None] / (v_eff[:, None] + v_eff[None, :])
+        mag = np.minimum(5.0 * np.exp(-gap / 0.08), 40.0) * yield_w
         push = np.sum((mag / np.maximum(dd, 1e-9))[..., None] * diff, axis=1)
-        acc += push + 0.6 * np.stack([-push[:, 1], push[:, 0]], -1)  # and sidestep (to the left), so they pass
+        side = np.where(walking, 0.6, 0.0)[:, None]  # walkers also sidestep (to the left), so they pass
+        acc += push + side * np.stack([-push[:, 1], push[:, 0]], -1)
         # hub: radial push plus a tangential one towards the goal's side, so agents walk around it
         r = np.maximum(np.linalg.norm(pos, axis=1), 1e-9)
         nrm = pos / r[:, None]
         tang = np.stack([-nrm[:, 1], nrm[:, 0]], -1) * np.sign(pos[:, 0] * to_goal[:, 1] - pos[:, 1] * to_goal[:, 0]
                                                                + 1e-12)[:, None]
-        mag = np.minimum(6.0 * np.exp(-(r - _ODY_HUB - radius) / 0.1), 40.0)
+        mag = np.minimum(6.0 * np.exp(-(r - _ODY_HUB - radius) / 0.07), 40.0)
         acc += mag[:, None] * (nrm + 0.7 * tang)
         # camera
         dc = pos - cam_sub[step]
         dcn = np.maximum(np.linalg.norm(dc, axis=1), 1e-9)
         mag = np.minimum(8.0 * np.exp(-(dcn - _ODY_CAM_CLEAR - radius) / 0.2), 40.0)
         acc += (mag / dcn)[:, None] * dc
-        # walkable ellipse border
-        rho = np.linalg.norm(pos / _ODY_WALK, axis=1)
-        grad = pos / _ODY_WALK**2
+        # walkable ellipse border (clearance measured radially, to the ellipse that bounds the agent's centre)
+        inner = _ODY_WALK - radius[:, None]
+        rho = np.maximum(np.linalg.norm(pos / inner, axis=1), 1e-9)
+        grad = pos / inner**2
         grad /= np.maximum(np.linalg.norm(grad, axis=1), 1e-9)[:, None]
-        mag = np.minimum(6.0 * np.exp(-((1.0 - rho) * _ODY_WALK.min() - radius) / 0.1), 40.0)
+        mag = np.minimum(6.0 * np.exp(-r * (1.0 / rho - 1.0) / 0.07), 40.0)
         acc -= mag[:, None] * grad
         vel += acc * h
         speed = np.linalg.norm(vel, axis=1)
@@ -467,7 +491,7 @@ def _crowd(rng: np.random.Generator, t: np.ndarray, cam_xy: np.ndarray, cam_fwd:
         diff = pos[:, None, :] - pos[None, :, :]
         dd = np.where(eye, np.inf, np.linalg.norm(diff, axis=2))
         over = np.maximum(radius[:, None] + radius[None, :] - dd, 0.0)
-        pos = pos + np.sum((0.5 * over / np.maximum(dd, 1e-9))[..., None] * diff, axis=1)
+        pos = pos + np.sum((0.5 * yield_w * over / np.maximum(dd, 1e-9))[..., None] * diff, axis=1)
         rho = np.linalg.norm(pos / (_ODY_WALK - radius[:, None]), axis=1)
         pos /= np.maximum(rho, 1.0)[:, None]
         r = np.maximum(np.linalg.norm(pos, axis=1), 1e-9)
@@ -570,19 +594,19 @@ def _odyssey(frames: int, seed: int, width: int, height: int) -> Scene:
     # a crowd walking inside the camera loop: articulated walkers (one slow stroller, one runner, the rest at
     # walking pace; some children), deforming crawlers and a hopping blob, stopping and going, crossing in front of
     # the camera, some slow, some fast
-    n_walk, n_crawl = int(rng.integers(6, 9)), 2
+    n_walk, n_crawl = int(rng.integers(6, 8)), 2
     size = np.where(rng.uniform(size=n_walk) < 0.2, rng.uniform(0.65, 0.8, n_walk), rng.uniform(0.9, 1.08, n_walk))
     v_walk = rng.uniform(0.85, 1.35, n_walk)
     v_walk[0], v_walk[1] = rng.uniform(0.3, 0.5), rng.uniform(1.8, 2.3)
     crawl_len = rng.uniform(0.32, 0.42, n_crawl)
     blob_r = rng.uniform(0.24, 0.3)
-    radius = np.concatenate([0.32 * size, 1.2 * crawl_len, [1.25 * blob_r]])
+    radius = np.concatenate([0.32 * size, 1.25 * crawl_len, [1.25 * blob_r]])
     v_pref = np.concatenate([v_walk, rng.uniform(0.15, 0.4, n_crawl), [rng.uniform(0.5, 0.9)]])
     pause_p = np.concatenate([rng.uniform(0.3, 0.8, n_walk), rng.uniform(0.5, 0.9, n_crawl), [0.5]])
     size_wh = np.concatenate([np.stack([0.5 * size, 1.76 * size], -1), np.stack([1.6 * crawl_len, 1.1 * crawl_len], -1),
                               [[2.0 * blob_r, 3.0 * blob_r]]])
     tan_half = (0.5 * width / K[0, 0], 0.5 * height / K[1, 1])
-    xy, heading, speed = _crowd(rng, t, eye[:, :2], fwd, radius, v_pref, pause_p, size_wh, tan_half, coverage=0.27)
+    xy, heading, speed = _crowd(rng, t, eye[:, :2], fwd, radius, v_pref, pause_p, size_wh, tan_half, coverage=0.34)
     for i in range(n_walk):
         _add_walker(b, rng, t, f"walker_{chr(ord('a') + i)}", float(size[i]), xy[:, i], heading[:, i], speed[:, i])
     for j in range(n_crawl):  # peristaltic squash and stretch along the heading, volume preserving

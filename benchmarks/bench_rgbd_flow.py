@@ -1,0 +1,99 @@
+"""Time the ``rgbd-flow`` predictor on one 16-frame chunk of a synthetic RGB-D log (default 320 x 240).
+
+The chunk is frames 0..15 with the pairs the predict stage requests for a first chunk followed by an overlapping
+one, ``required_pairs((0, 15), None, (12, 27))``: every (i, i), the reference row (0, t) and the 4 x 4 overlap
+block (43 maps). Prints the median wall time of ``--runs`` runs (after one warm-up) as frames per second, the
+CPU time, the machine's load average (other processes on a 2-core machine slow every number down), and the
+accuracy of the chunk's camera poses against ground truth.
+
+    .venv/bin/python benchmarks/bench_rgbd_flow.py [--scene odyssey] [--width 320] [--height 240] [--runs 7]
+        [--threads 2] [--preset medium] [--blas-threads 1|N|env]
+
+``--threads`` is OpenCV's thread count while predicting (default: all cores); ``--blas-threads N`` (default 1)
+sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS before numpy loads, as the pipeline's dask workers do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+if __name__ == "__main__":  # must happen before numpy is imported
+    _n = sys.argv[sys.argv.index("--blas-threads") + 1] if "--blas-threads" in sys.argv else "1"
+    if _n != "env":
+        os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = _n
+
+import numpy as np  # noqa: E402
+
+from schemas.pairs import required_pairs  # noqa: E402
+from stages.io.ground_truth import read_gt_frames  # noqa: E402
+from stages.io.source_log import SourceLog  # noqa: E402
+from stages.predictors.base import ChunkInput, validate_prediction  # noqa: E402
+from stages.predictors.rgbd_flow import RgbdFlowParams, RgbdFlowPredictor  # noqa: E402
+from stages.synth.writer import synthesize  # noqa: E402
+
+FRAMES = 16
+
+
+def load_chunk(path: str) -> ChunkInput:
+    log = SourceLog(path)
+    times = log.frame_times()
+    frames = log.read_frames(int(times[0]), int(times[FRAMES - 1]))
+    return ChunkInput(chunk=0, frames=np.arange(FRAMES), log_time_ns=np.asarray(times[:FRAMES]),
+                      rgb=np.stack([f.rgb for f in frames]), depth_m=np.stack([f.depth_m for f in frames]),
+                      K=np.stack([f.K for f in frames]), source_path=path)
+
+
+def pose_errors(path: str, chunk: ChunkInput, T_pred: np.ndarray) -> tuple[float, float, float]:
+    """Max rotation error (deg), max translation error (m) over the chunk, and the median GT depth (m)."""
+    gt = read_gt_frames(path, int(chunk.log_time_ns[0]), int(chunk.log_time_ns[-1]))
+    T_gt = np.linalg.inv(gt[0].T_world_cam) @ np.stack([g.T_world_cam for g in gt])
+    E = np.linalg.inv(T_gt) @ T_pred
+    rot = np.degrees(np.arccos(np.clip((np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    return float(rot.max()), float(np.linalg.norm(E[:, :3, 3], axis=1).max()), float(np.median(gt[0].depth_m))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", default="odyssey", choices=["kubric", "odyssey", "driving"])
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--height", type=int, default=240)
+    ap.add_argument("--runs", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="OpenCV threads while predicting")
+    ap.add_argument("--preset", default=None, choices=["ultrafast", "fast", "medium"], help="DIS preset")
+    ap.add_argument("--blas-threads", default="1", help="OpenBLAS threads (set before numpy loads), or env")
+    args = ap.parse_args()
+
+    params = RgbdFlowParams() if args.preset is None else RgbdFlowParams(dis_preset=args.preset)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, f"{args.scene}.mcap")
+        synthesize(path, args.scene, FRAMES, 1, args.width, args.height)
+        chunk = load_chunk(path)
+        pairs = required_pairs((0, FRAMES - 1), None, (12, 27))
+        predictor = RgbdFlowPredictor(params, num_threads=args.threads)
+        pred = predictor.predict(chunk, pairs)  # warm-up
+        validate_prediction(pred, chunk, pairs, predictor.name)
+        wall, cpu = [], []
+        load0 = os.getloadavg()[0]
+        for _ in range(args.runs):
+            t0, c0 = time.perf_counter(), time.process_time()
+            pred = predictor.predict(chunk, pairs)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+        rot, trans, depth = pose_errors(path, chunk, pred.T_chunk_cam)
+    med = float(np.median(wall))
+    print(f"rgbd-flow {args.scene} {args.width}x{args.height}, {FRAMES} frames, {len(pairs)} maps, "
+          f"preset {params.dis_preset}, {args.threads} OpenCV threads, {os.cpu_count()} cores")
+    print(f"  wall median {med * 1000:.0f} ms (min {min(wall) * 1000:.0f}, max {max(wall) * 1000:.0f}, "
+          f"{args.runs} runs), CPU median {np.median(cpu) * 1000:.0f} ms, "
+          f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}")
+    print(f"  {FRAMES / med:.1f} frames/s")
+    print(f"  pose error vs ground truth: max rotation {rot:.3f} deg, max translation {trans * 100:.1f} cm "
+          f"(median depth {depth:.1f} m)")
+
+
+if __name__ == "__main__":
+    main()

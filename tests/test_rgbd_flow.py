@@ -1,0 +1,185 @@
+"""The rgbd-flow predictor recovers camera motion, point maps and moving pixels of synthetic RGB-D logs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pipeline.errors import InputError
+from schemas.pairs import required_pairs
+from stages.geometry.rest_pose import points_at_time
+from stages.io.ground_truth import read_gt_frames
+from stages.io.source_log import SourceLog
+from stages.predictors.base import ChunkInput, validate_prediction
+from stages.predictors.rgbd_flow import RgbdFlowParams, RgbdFlowPredictor
+
+W, H, S = 128, 96, 16
+FIRST = 100  # global index of the chunk's first frame: pairs use global frame numbers
+PAIRS = required_pairs((FIRST, FIRST + S - 1), (FIRST - 12, FIRST + 3), (FIRST + 12, FIRST + 27))
+
+
+def _chunk(path, first: int = FIRST) -> ChunkInput:
+    log = SourceLog(path)
+    times = log.frame_times()
+    frames = log.read_frames(int(times[0]), int(times[S - 1]))
+    return ChunkInput(chunk=3, frames=np.arange(first, first + S), log_time_ns=np.asarray(times[:S]),
+                      rgb=np.stack([f.rgb for f in frames]), depth_m=np.stack([f.depth_m for f in frames]),
+                      K=np.stack([f.K for f in frames]), source_path=str(path))
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """scene name -> (chunk, ground-truth frames, prediction, state), computed once per scene."""
+    from stages.synth.writer import synthesize
+
+    root = tmp_path_factory.mktemp("rgbd")
+    cache = {}
+
+    def get(name: str):
+        if name not in cache:
+            path = root / f"{name}.mcap"
+            synthesize(str(path), name, S, 1, W, H)
+            chunk = _chunk(path)
+            gt = read_gt_frames(path, int(chunk.log_time_ns[0]), int(chunk.log_time_ns[-1]))
+            pred, state = RgbdFlowPredictor(RgbdFlowParams(), num_threads=2).analyse(chunk, PAIRS)
+            cache[name] = (chunk, gt, pred, state)
+        return cache[name]
+
+    return get
+
+
+def _rot_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def _gt_points(gt, i: int, t: int) -> np.ndarray:
+    """Ground truth P_i(t) in the chunk frame (first camera), metres, (H, W, 3)."""
+    T_chunk_world = np.linalg.inv(gt[0].T_world_cam)
+    X = points_at_time(gt[i].rest_xyz, gt[i].object_id, gt[t].world_from_rest).reshape(-1, 3)
+    return (X @ T_chunk_world[:3, :3].T + T_chunk_world[:3, 3]).reshape(H, W, 3)
+
+
+def _dynamic(g) -> np.ndarray:
+    return np.isin(g.object_id, list(g.dynamic_ids))
+
+
+@pytest.mark.parametrize("name", ["odyssey", "driving"])
+def test_camera_poses_match_ground_truth(scene, name):
+    chunk, gt, pred, _ = scene(name)
+    validate_prediction(pred, chunk, PAIRS, "rgbd-flow")
+    assert np.allclose(pred.T_chunk_cam[0], np.eye(4))
+    T_gt = np.linalg.inv(gt[0].T_world_cam) @ np.stack([g.T_world_cam for g in gt])
+    depth = float(np.median(gt[0].depth_m))
+    for j in range(1, S):
+        E = np.linalg.inv(T_gt[j]) @ pred.T_chunk_cam[j]  # metric: no scale to fit
+        assert _rot_deg(E[:3, :3]) < 1.5, (name, j)
+        assert np.linalg.norm(E[:3, 3]) < 0.05 * depth, (name, j)
+
+
+@pytest.mark.parametrize("name", ["odyssey", "driving"])
+def test_own_time_points_match_depth_lifted_ground_truth(scene, name):
+    chunk, gt, pred, _ = scene(name)
+    for j in range(S):
+        g = gt[j]
+        near = g.depth_m < 80.0  # the driving sky is beyond max_depth_m (clamped, confidence ~1)
+        err = np.linalg.norm(pred.points[(FIRST + j, FIRST + j)] - _gt_points(gt, j, j), axis=-1) / g.depth_m
+        assert np.median(err[near]) < 0.04, (name, j)
+        assert np.mean(err[near] < 0.1) > 0.9, (name, j)
+        assert np.all(pred.confidence[(FIRST + j, FIRST + j)][~near] < 1.01)
+
+
+def test_reference_row_tracks_follow_the_points(scene):
+    chunk, gt, pred, _ = scene("odyssey")
+    dyn = _dynamic(gt[0])
+    for t in (1, 4, 8, 15):
+        c = pred.confidence[(FIRST, FIRST + t)]
+        err = np.linalg.norm(pred.points[(FIRST, FIRST + t)] - _gt_points(gt, 0, t), axis=-1) / gt[0].depth_m
+        confident = c > np.median(c)
+        # at 128 x 96 the chunk-local drift grows by ~0.2 % of the depth per frame
+        assert np.median(err[confident & ~dyn]) < 0.005 + 0.0025 * t, t
+        # the confidence orders the errors: the least confident quarter is clearly worse
+        q = np.quantile(c, [0.25, 0.75])
+        assert err[c <= q[0]].mean() > 1.5 * err[c >= q[1]].mean(), t
+
+
+def test_dynamic_flags_find_moving_objects(scene):
+    chunk, gt, pred, state = scene("kubric")
+    validate_prediction(pred, chunk, PAIRS, "rgbd-flow")
+    flagged = state.dynamic
+    truth = np.stack([_dynamic(g) for g in gt])
+    precision = (flagged & truth).sum() / max(flagged.sum(), 1)
+    recall = (flagged & truth).sum() / truth.sum()
+    assert precision > 0.6 and precision > 1.5 * truth.mean(), (precision, truth.mean())
+    assert recall > 0.3, recall
+    # flagged pixels are less confident, and moving objects are less confident than the static scene
+    own = np.stack([pred.confidence[(FIRST + j, FIRST + j)] for j in range(S)])
+    assert np.median(own[flagged]) < 0.5 * np.median(own[~flagged])
+    assert np.median(own[truth]) < np.median(own[~truth])
+
+
+def test_moving_points_move_static_points_stay(scene):
+    chunk, gt, pred, state = scene("kubric")
+    for t in (1, 2):
+        P, P0 = pred.points[(FIRST, FIRST + t)], pred.points[(FIRST, FIRST)]
+        c = pred.confidence[(FIRST, FIRST + t)]
+        moved = np.linalg.norm(P - P0, axis=-1) / gt[0].depth_m
+        gt_moved = np.linalg.norm(_gt_points(gt, 0, t) - _gt_points(gt, 0, 0), axis=-1) / gt[0].depth_m
+        tracked = c > 1.5  # not the static fall-back of a lost track
+        static, moving = tracked & (gt_moved < 1e-6), tracked & (gt_moved > 0.05)
+        assert moving.sum() > 100, t
+        assert np.median(moved[static]) < 0.01, t
+        # DIS under-estimates the fast kubric objects' flow (~0.5-0.7 of their motion at this size)
+        assert np.median(moved[moving]) > 0.35 * np.median(gt_moved[moving]), t
+        assert np.median(moved[moving]) > 5 * np.median(moved[static]), t
+
+
+def test_invalid_depth_is_filled_with_low_confidence(scene):
+    chunk, gt, _, _ = scene("odyssey")
+    depth = chunk.depth_m.copy()
+    depth[:, 20:40, 30:60] = 0.0
+    depth[3, :, :] = np.where(np.arange(W)[None] % 7 == 0, np.nan, depth[3])
+    holed = dataclasses.replace(chunk, depth_m=depth)
+    pred = RgbdFlowPredictor(RgbdFlowParams()).predict(holed, PAIRS)
+    validate_prediction(pred, holed, PAIRS, "rgbd-flow")
+    c = pred.confidence[(FIRST + 5, FIRST + 5)]
+    assert np.all(c[20:40, 30:60] < 1.01) and np.median(c) > 5.0
+    z = pred.points[(FIRST + 5, FIRST + 5)]
+    assert np.isfinite(z).all()
+
+
+def test_missing_depth_or_intrinsics_raise_one_line_input_error(scene):
+    chunk = scene("odyssey")[0]
+    predictor = RgbdFlowPredictor(RgbdFlowParams())
+    with pytest.raises(InputError, match="needs a depth topic; pass --depth-topic or use a monocular predictor"):
+        predictor.predict(dataclasses.replace(chunk, depth_m=None), PAIRS)
+    with pytest.raises(InputError, match="intrinsics"):
+        predictor.predict(dataclasses.replace(chunk, K=None), PAIRS)
+
+
+def test_deterministic_and_thread_count_independent(scene):
+    chunk, _, pred, _ = scene("kubric")
+    again = RgbdFlowPredictor(RgbdFlowParams(), num_threads=1).predict(chunk, PAIRS)
+    assert np.array_equal(pred.T_chunk_cam, again.T_chunk_cam)
+    for key in PAIRS:
+        assert np.array_equal(pred.points[key], again.points[key]), key
+        assert np.array_equal(pred.confidence[key], again.confidence[key]), key
+
+
+def test_short_chunks(scene):
+    chunk = scene("odyssey")[0]
+    for n in (1, 2):
+        short = dataclasses.replace(chunk, frames=chunk.frames[:n], log_time_ns=chunk.log_time_ns[:n],
+                                    rgb=chunk.rgb[:n], depth_m=chunk.depth_m[:n], K=chunk.K[:n])
+        pairs = required_pairs((FIRST, FIRST + n - 1), None, None)
+        pred = RgbdFlowPredictor(RgbdFlowParams()).predict(short, pairs)
+        validate_prediction(pred, short, pairs, "rgbd-flow")
+
+
+def test_every_param_is_documented():
+    from pipeline.params import describe_fields
+
+    assert all(describe_fields(RgbdFlowParams).values())
+    with pytest.raises(ValueError):
+        RgbdFlowParams(min_depth_m=5.0, max_depth_m=1.0)
