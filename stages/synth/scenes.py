@@ -368,14 +368,14 @@ def _crowd(rng: np.random.Generator, t: np.ndarray, cam_xy: np.ndarray, cam_fwd:
     """Walk n disc agents (``radius`` (n,)) on the floor, goal to goal with pauses, around each other, the hub and
     the camera (``cam_xy`` (F, 2) looking along the unit ``cam_fwd`` (F, 2)).
 
-    Every 1.5-4 s or on arrival an agent picks a new goal, nearby or in front of the camera, mostly the one that
+    Every 1-3 s or on arrival an agent picks a new goal, nearby or in front of the camera, mostly the one that
     brings the crowd's estimated share of the camera's view (each agent a half-filled ``size_wh`` (n, 2) box at
     its depth, with the half field of view's tangents ``tan_half_fov``) closest to ``coverage``; then it may
     pause 0.8-3.5 s (probability ``pause_p`` (n,) on arrival, half that otherwise; turning towards the goal).
     It walks there at its preferred speed ``v_pref`` (n,) while exponential social forces push it off the other
-    agents (with a sidestep, so they pass; the faster gives way more), the hub (and around it), the camera and
-    the walkable ellipse's border; hard limits then keep bodies apart, inside the annulus and at least 0.9 m off
-    the camera. A deterministic function of ``rng``'s state. Returns per-frame positions (F, n, 2), headings
+    agents (with a sidestep, so they pass; the faster gives way more, a standing one hardly), the hub (and around
+    it), the camera and the walkable ellipse's border; hard limits then keep bodies apart, inside the annulus and
+    at least 0.9 m off the camera. A deterministic function of ``rng``'s state. Returns per-frame positions (F, n, 2), headings
     (F, n) and speeds (F, n).
     """
     F, n = len(t), len(radius)
@@ -415,7 +415,7 @@ def _crowd(rng: np.random.Generator, t: np.ndarray, cam_xy: np.ndarray, cam_fwd:
             pos[i] = cands[ok[rng.integers(ok.size)] if rng.uniform() < 0.15 else ok[np.argmin(miss[ok])]]
 
     def new_goal(i: int, f: int) -> np.ndarray:
-        # of two goals in front of the camera (where it will look in a while) and three nearby ones, mostly take
+        # of three goals in front of the camera (where it will look in a while) and two nearby ones, mostly take
         # the one that brings the crowd's share of the view closest to ``coverage``
         g = min(f + lead, F - 1)
         others = np.arange(n) != i
