@@ -16,7 +16,6 @@ leaves either the previous complete unit or nothing.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 import uuid
@@ -112,15 +111,6 @@ class RunStore:
         for trash in self.root.glob("*/.trash-*"):
             shutil.rmtree(trash, ignore_errors=True)
 
-    def remove_unit(self, stage: str, unit: str) -> None:
-        path = self.unit_dir(stage, unit)
-        if path.exists():
-            shutil.rmtree(path)
-
-    def units(self, stage: str) -> list[str]:
-        d = self.root / stage
-        return sorted(p.name for p in d.iterdir() if p.is_dir() and not p.name.startswith(".")) if d.exists() else []
-
     def write_run_info(self, info: dict[str, Any]) -> None:
         self.root.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.root / "run.json", json.dumps(info, indent=2, sort_keys=True))
@@ -132,14 +122,3 @@ class RunStore:
                                 f"create one with `longdpm run INPUT.mcap --out {self.root}`")
         return json.loads(path.read_text())
 
-
-def disk_usage_mb(path: Path) -> float:
-    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) / 1e6 if path.exists() else 0.0
-
-
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        return True
-    except OSError:
-        return False

@@ -38,6 +38,7 @@ from pipeline.errors import ConfigError, InputError
 from schemas import foxglove, topics
 from schemas.frames import CAMERA_FRAME, WORLD_FRAME
 from schemas.mcap_io import McapArtifactWriter
+from stages.io.source_log import nearest_index
 from stages.io.tum import read_tum
 
 __all__ = ["LOG_TIME_START_NS", "TUM_INTRINSICS", "import_frames", "import_sevenscenes", "import_tum",
@@ -242,17 +243,6 @@ def _seconds_to_ns(text: str, where: str) -> int:
     return int((value * 1_000_000_000).to_integral_value(rounding=ROUND_HALF_EVEN))
 
 
-def _nearest(times: np.ndarray, t: int) -> int | None:
-    if len(times) == 0:
-        return None
-    i = int(np.searchsorted(times, t))
-    if i == 0:
-        return 0
-    if i == len(times):
-        return i - 1
-    return i if times[i] - t < t - times[i - 1] else i - 1
-
-
 def _require_dir(path: Path, what: str, fix: str) -> Path:
     if not path.exists():
         raise InputError(f"{what} {path} does not exist; {fix}")
@@ -331,7 +321,7 @@ class _GtTrack:
             out[:3, :3] = (r0 * Rotation.from_rotvec(a * (r0.inv() * r1).as_rotvec())).as_matrix()
             out[:3, 3] = (1 - a) * T0[:3, 3] + a * T1[:3, 3]
             return out
-        j = _nearest(times, t)
+        j = nearest_index(times, t)
         if j is not None and abs(int(times[j]) - t) <= TUM_ASSOC_TOL_NS:
             return self.T[j].copy()
         return None
@@ -403,7 +393,7 @@ def import_tum(src: str | os.PathLike, out: str | os.PathLike, max_frames: int |
                 raise InputError(f"{path} (listed in rgb.txt) does not exist; re-extract the sequence")
             data, fmt, size = _image_file(path)
             depth = None
-            j = _nearest(depth_times, t)
+            j = nearest_index(depth_times, t)
             if j is not None and abs(int(depth_times[j]) - t) <= TUM_ASSOC_TOL_NS:
                 raw = _depth_file(root / depth_list[j][1])
                 depth = ((raw.astype(np.float32) / np.float32(TUM_DEPTH_FACTOR)).astype(np.float32), "32FC1")

@@ -156,7 +156,7 @@ class SourceLog:
             t = message.log_time
             rgb = self._decode(sel.image_topic, message)
             depth = None
-            j = _nearest(depth_times, t)
+            j = nearest_index(depth_times, t)
             if j is not None and (tol is None or abs(int(depth_times[j]) - t) <= tol):
                 depth = self._decode(sel.depth_topic, depths[j])
                 if depth.shape != rgb.shape[:2]:
@@ -438,7 +438,7 @@ class SourceLog:
         if self._calibration is None:
             self._load_calibration(t, t)
         times, Ks = self._calibration
-        j = _nearest(times, t)
+        j = nearest_index(times, t)
         if j is None:
             return None
         K, (w, h) = Ks[j]
@@ -538,7 +538,7 @@ def _depth_array(msg: Any, schema_name: str) -> np.ndarray:
     return depth
 
 
-def _nearest(times: np.ndarray, t: int) -> int | None:
+def nearest_index(times: np.ndarray, t: int) -> int | None:
     """Index of the sorted ``times`` entry nearest ``t`` (earlier wins ties), None if empty."""
     if len(times) == 0:
         return None

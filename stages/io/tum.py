@@ -8,11 +8,11 @@ skipped, as is anything after a ``#`` on a line. Fields are separated by any whi
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.atomic import write_text_atomic
 from pipeline.errors import InputError
 from schemas.geometry_np import matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
@@ -125,19 +125,5 @@ def write_tum(path: str | os.PathLike, timestamps_s: np.ndarray, T_world_cam: np
         lines.append(f"{t[k]:.9f} {vals}")
     payload = "\n".join(lines) + "\n"
 
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    write_text_atomic(p, payload)
     return p
