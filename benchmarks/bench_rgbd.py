@@ -1,0 +1,406 @@
+"""Issue 4 on real pixels: rgbd-flow + LongDPM against its own chained odometry and Open3D RGB-D odometry.
+
+    .venv/bin/python benchmarks/bench_rgbd.py --out DIR [--logs sevenscenes kubric odyssey driving]
+        [--frames 300] [--width 160] [--height 120] [--seed 0] [--results /tmp/bench_rgbd_results.md]
+        [--no-monocular] [--no-open3d]
+
+Needs the benchmark-only peer (not a project dependency): ``apt-get install -y libusb-1.0-0`` and
+``.venv/bin/pip install open3d-cpu``. Logs: the 100 real 640x480 7-Scenes redkitchen frames
+(``longdpm import sevenscenes``, full resolution) and synthetic ``longdpm synth`` scenes (kubric, odyssey,
+driving). For each log the rows are
+
+(i)   ``rgbd-flow`` + LongDPM, L=16, O=4, default ``static-irls`` registration;
+(ii)  the same with ``--set register.method=base-window``;
+(iii) the same with ``--set register.method=all-pixels-irls``;
+(iv)  rgbd-flow's own frame-to-frame odometry chained without chunking (``chunk.length=2``, ``chunk.overlap=1``,
+      ``register.method=base-window``: each consecutive pair's predicted camera motion, chained);
+(v)   Open3D RGB-D odometry (``benchmarks/open3d_odometry.py``), at each depth truncation of ``O3D_TRUNC``.
+
+(ii) and (iii) run in a copy of (i)'s run directory, so only register / associate / fuse re-execute (predict is
+cached, its fingerprint does not depend on the registration method); their wall seconds are that incremental
+time, and the table also gives the from-scratch equivalent (+ (i)'s chunk and predict seconds). Metrics:
+``longdpm eval RUN --json`` (Sim(3) ATE, RPE trans / rot per frame step) and ``--se3`` (metric ATE: the depth
+is metric, so is rgbd-flow). Open3D's TUM file is compared with the log's /gt/ poses written as TUM by the same
+``longdpm eval --gt-tum --est-tum`` code. Writes one markdown table per log (with the exact commands) to
+``--results`` and everything as JSON to ``DIR/results.json``. Finally imports the monocular DAVIS and M3DGR
+image folders and records the one-line message where ``longdpm run`` stops with ``--predictor rgbd-flow`` and
+with the default predictor (they have no depth and no ground truth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stages.io.ground_truth import read_gt_poses  # noqa: E402
+from stages.io.source_log import SourceLog  # noqa: E402
+from stages.io.tum import write_tum  # noqa: E402
+
+PY = str(ROOT / ".venv" / "bin" / "python") if (ROOT / ".venv" / "bin" / "python").exists() else sys.executable
+LONGDPM = str(Path(PY).parent / "longdpm")
+SHARED = ROOT.parent / "shared" / "data"
+SEVENSCENES = SHARED / "sevenscenes_redkitchen_tsdf_fusion"
+MONOCULAR = {
+    "davis_lady_running": SHARED / "davis_lady_running_monst3r" / "demo_data" / "lady-running",
+    "m3dgr_dynamic_person_1": SHARED / "m3dgr_dynamic_person_1" / "baseline_systems" / "TartanVO_M3DGR" / "data"
+    / "M3DGR" / "visual" / "indoor" / "dynamic_person_1",
+}
+# M3DGR's colour intrinsics (PROVENANCE.md: the repo's realsense colour config), passed to the import
+M3DGR_K = ["--fx", "607.79772949218", "--fy", "607.83526613281", "--cx", "328.79772949218", "--cy", "245.53321838378"]
+# Open3D depth truncation(s) per log, metres: Open3D's default OdometryOption.depth_max (4 m, indoor) and,
+# for the synthetic scenes whose depth extends beyond it, one that keeps the scene (rgbd_flow.max_depth_m = 80
+# for driving).
+O3D_TRUNC = {"sevenscenes": [4.0], "kubric": [4.0, 12.0], "odyssey": [4.0, 10.0], "driving": [4.0, 80.0]}
+
+VARIANTS = [  # (key, label, extra args, copy predict from)
+    ("i", "rgbd-flow + LongDPM, static-irls (default)", [], None),
+    ("ii", "rgbd-flow + LongDPM, base-window", ["--set", "register.method=base-window"], "i"),
+    ("iii", "rgbd-flow + LongDPM, all-pixels-irls", ["--set", "register.method=all-pixels-irls"], "i"),
+    ("iv", "rgbd-flow chained frame-to-frame (L=2, O=1, base-window)",
+     ["--set", "chunk.length=2", "--set", "chunk.overlap=1", "--set", "register.method=base-window"], None),
+]
+
+
+def _rel(p: str | Path) -> str:
+    s = str(p)
+    return s[len(str(ROOT)) + 1:] if s.startswith(str(ROOT) + "/") else s
+
+
+def _cmd_str(cmd: list[str]) -> str:
+    return " ".join(shlex.quote(_rel(c)) for c in cmd)
+
+
+def run(cmd: list[str], check: bool = True) -> tuple[subprocess.CompletedProcess, float]:
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    if check and p.returncode != 0:
+        raise SystemExit(f"failed ({p.returncode}): {_cmd_str(cmd)}\n{p.stdout[-2000:]}\n{p.stderr[-4000:]}")
+    return p, dt
+
+
+def _json_line(text: str) -> dict:
+    for line in reversed(text.strip().splitlines()):
+        line = line.strip()
+        if line.startswith("{"):
+            return json.loads(line)
+    raise ValueError(f"no JSON in output: {text[-500:]}")
+
+
+def eval_run(run_dir: Path) -> dict:
+    sim3 = _json_line(run([LONGDPM, "eval", str(run_dir), "--json"])[0].stdout)
+    se3 = _json_line(run([LONGDPM, "eval", str(run_dir), "--json", "--se3"])[0].stdout)
+    return {"sim3": sim3, "se3": se3}
+
+
+def eval_tum(gt: Path, est: Path) -> dict:
+    base = [LONGDPM, "eval", "--gt-tum", str(gt), "--est-tum", str(est), "--json"]
+    return {"sim3": _json_line(run(base)[0].stdout), "se3": _json_line(run(base + ["--se3"])[0].stdout)}
+
+
+NOMINAL_LEVEL = {"static": 0, "static-irls": 0, "all-pixels": 1, "all-pixels-irls": 1, "base-window": 2}
+
+
+def register_levels(run_dir: Path) -> tuple[str, int]:
+    """Pairs per fallback level ("n0/n1/n2": 0 static anchors, 1 all confident pixels, 2 predicted camera poses)
+    and how many pairs fell below their method's own level (a real fallback)."""
+    import pyarrow.parquet as pq
+
+    rows = [pq.read_table(p, columns=["method", "fallback_level"]).to_pylist()[0]
+            for p in sorted((run_dir / "register").glob("pair-*/pair.parquet"))]
+    hist = [sum(1 for r in rows if r["fallback_level"] == lv) for lv in range(3)]
+    fell = sum(1 for r in rows if r["fallback_level"] > NOMINAL_LEVEL.get(r["method"], 0))
+    return "/".join(map(str, hist)), fell
+
+
+def chunk_frames(run_dir: Path) -> int:
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(run_dir / "chunk" / "video" / "chunks.parquet").to_pydict()
+    return int(sum(e - s + 1 for s, e in zip(t["start_frame"], t["end_frame"])))
+
+
+def make_log(name: str, out: Path, args) -> tuple[Path, list[str]]:
+    log = out / f"{name}.mcap"
+    if name == "sevenscenes":
+        cmd = [LONGDPM, "import", "sevenscenes", str(SEVENSCENES), str(log)]
+    else:
+        cmd = [LONGDPM, "synth", str(log), "--scene", name, "--frames", str(args.frames), "--seed", str(args.seed),
+               "--width", str(args.width), "--height", str(args.height)]
+    if not log.exists():
+        run(cmd)
+    return log, cmd
+
+
+def bench_log(name: str, out: Path, args) -> dict:
+    d = out / name
+    d.mkdir(parents=True, exist_ok=True)
+    log, log_cmd = make_log(name, d, args)
+    t_gt, T_gt = read_gt_poses(log)
+    gt_tum = d / "gt.tum"
+    write_tum(gt_tum, t_gt / 1e9, T_gt)
+    slog = SourceLog(log)
+    n_frames = len(slog.frame_times())
+    w, h = slog.image_size()
+    res = {"log": name, "frames": n_frames, "width": w, "height": h, "log_cmd": _cmd_str(log_cmd),
+           "load_start": os.getloadavg(), "busy_start": busy_processes(), "rows": []}
+    predict_i = None
+    for key, label, extra, copy_from in VARIANTS:
+        rd = d / f"run_{key}"
+        if rd.exists():
+            shutil.rmtree(rd)
+        if copy_from is not None:
+            shutil.copytree(d / f"run_{copy_from}", rd)
+        summ = d / f"summary_{key}.json"
+        cmd = [LONGDPM, "run", str(log), "--out", str(rd), "--predictor", "rgbd-flow", "--progress", "off",
+               "--summary-json", str(summ), *extra]
+        load0 = os.getloadavg()[0]
+        _, wall = run(cmd)
+        s = json.loads(summ.read_text())
+        st = s["stages"]
+        ev = eval_run(rd)
+        tum = d / f"est_{key}.tum"
+        run([LONGDPM, "export", str(rd), "--tum", str(tum)])
+        row = {"key": key, "label": label, "cmd": _cmd_str(cmd), "wall_s": wall, "load_1m": load0,
+               "stage_s": {k: v["seconds"] for k, v in st.items()},
+               "executed": {k: v["executed"] for k, v in st.items()}, "peak_rss_mb": s.get("peak_rss_mb"),
+               "eval": ev}
+        if st["predict"]["executed"] > 0:
+            cf = chunk_frames(rd)
+            row["predict_fps_video"] = n_frames / st["predict"]["seconds"]
+            row["predict_fps_chunk"] = cf / st["predict"]["seconds"]
+            row["chunk_frames"] = cf
+        if key == "i":
+            predict_i = st["chunk"]["seconds"] + st["predict"]["seconds"]
+        elif copy_from is not None:
+            row["scratch_equiv_s"] = wall + (predict_i or 0.0)
+        row["levels"], row["fallbacks"] = register_levels(rd)
+        res["rows"].append(row)
+        print(f"[{name}] ({key}) ATE sim3 {ev['sim3']['ate']:.4f} se3 {ev['se3']['ate']:.4f} "
+              f"wall {wall:.1f}s", flush=True)
+    if not args.no_open3d:
+        for trunc in O3D_TRUNC.get(name, [4.0]):
+            tum = d / f"open3d_trunc{trunc:g}.tum"
+            cmd = [PY, str(ROOT / "benchmarks" / "open3d_odometry.py"), str(log), str(tum), "--depth-trunc",
+                   f"{trunc:g}", "--json"]
+            load0 = os.getloadavg()[0]
+            p, wall = run(cmd)
+            info = _json_line(p.stdout)
+            ev = eval_tum(gt_tum, tum)
+            res["rows"].append({"key": "v", "label": f"Open3D RGB-D odometry (hybrid, depth_trunc {trunc:g} m)",
+                                "cmd": _cmd_str(cmd), "wall_s": wall, "load_1m": load0, "eval": ev,
+                                "open3d": info})
+            print(f"[{name}] (v, trunc {trunc:g}) ATE sim3 {ev['sim3']['ate']:.4f} se3 {ev['se3']['ate']:.4f} "
+                  f"failures {info['failures']} wall {wall:.1f}s", flush=True)
+    res["load_end"] = os.getloadavg()
+    res["eval_cmds"] = [
+        _cmd_str([LONGDPM, "eval", str(d / "run_KEY"), "--json"]) + "   # and with --se3",
+        _cmd_str([LONGDPM, "export", str(d / "run_KEY"), "--tum", str(d / "est_KEY.tum")]),
+        _cmd_str([LONGDPM, "eval", "--gt-tum", str(gt_tum), "--est-tum", str(d / "open3d_truncT.tum"), "--json"])
+        + "   # and with --se3; gt.tum = read_gt_poses(LOG) written with write_tum",
+    ]
+    return res
+
+
+def bench_monocular(out: Path) -> list[dict]:
+    rows = []
+    d = out / "monocular"
+    d.mkdir(parents=True, exist_ok=True)
+    for name, src in MONOCULAR.items():
+        log = d / f"{name}.mcap"
+        imp = [LONGDPM, "import", "frames", str(src), str(log)] + (M3DGR_K if name.startswith("m3dgr") else [])
+        p, _ = run(imp, check=False)
+        row = {"clip": name, "import_cmd": _cmd_str(imp), "import_rc": p.returncode,
+               "import_msg": (p.stdout + p.stderr).strip().splitlines()[-1:] or [""], "runs": []}
+        if p.returncode == 0:
+            for pred in ["rgbd-flow", None]:
+                rd = d / f"run_{name}_{pred or 'default'}"
+                shutil.rmtree(rd, ignore_errors=True)
+                cmd = [LONGDPM, "run", str(log), "--out", str(rd), "--progress", "off"]
+                if pred:
+                    cmd[3:3] = ["--predictor", pred]
+                r, wall = run(cmd, check=False)
+                lines = [ln for ln in (r.stdout + r.stderr).strip().splitlines() if ln.strip()]
+                row["runs"].append({"predictor": pred or "default (oracle)", "cmd": _cmd_str(cmd),
+                                    "rc": r.returncode, "last_line": lines[-1] if lines else "", "wall_s": wall})
+        rows.append(row)
+    return rows
+
+
+def busy_processes(threshold: float = 20.0) -> list[str]:
+    """Other processes using more than ``threshold`` % CPU (the load this benchmark shares the machine with)."""
+    ps = subprocess.run(["ps", "-eo", "pid,ppid,pcpu,args", "--sort=-pcpu"], capture_output=True, text=True).stdout
+    me = os.getpid()
+    busy = []
+    for ln in ps.splitlines()[1:]:
+        parts = ln.split(None, 3)
+        if len(parts) < 4:
+            continue
+        pid, ppid, pcpu, cmd = int(parts[0]), int(parts[1]), float(parts[2]), parts[3]
+        if pcpu > threshold and me not in (pid, ppid) and "ps -eo" not in cmd:
+            busy.append(f"{pid} {pcpu:.0f}% {cmd[:110]}")
+    return busy
+
+
+def _code(text: str) -> str:
+    """An inline markdown code span that survives backticks inside ``text``."""
+    return f"`` {text} ``" if "`" in text else f"`{text}`"
+
+
+def _f(x, nd=4) -> str:
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def markdown(results: list[dict], mono: list[dict], env: dict) -> str:
+    out = ["# RGB-D evaluation on real pixels (issue 4): rgbd-flow + LongDPM vs chained odometry vs Open3D", "",
+           f"Machine: {env['machine']}. {env['versions']}. Load average at start {env['load_start']}, "
+           f"at end {env['load_end']} (1/5/15 min); {env['load_note']}", "",
+           "Peer install (benchmark-only): `apt-get install -y libusb-1.0-0` (libusb-1.0-0 "
+           f"{env['libusb']}) and `.venv/bin/pip install open3d-cpu` (open3d-cpu {env['open3d']}).", "",
+           "Command: `" + env["cmd"] + "`", "",
+           "ATE = RMSE of positions after alignment (Sim(3) column: `longdpm eval --json`; SE(3) column: `--se3`, "
+           "metric), m. RPE = per-frame-step relative pose error (translation m, rotation deg). Wall s = the "
+           "whole `longdpm run` process (for (ii)/(iii): in a copy of (i)'s run dir, predict cached; "
+           "'scratch' adds (i)'s chunk+predict seconds). Predict frames/s = video frames / predict-stage seconds "
+           "(chunk frames incl. overlaps / s in brackets) from `--summary-json`. Pairs at level 0/1/2: registered "
+           "chunk pairs solved from static anchors / all confident overlap pixels / predicted camera poses "
+           "(base-window); fallbacks = pairs below their method's own level.", ""]
+    for r in results:
+        out += [f"## {r['log']} ({r['frames']} frames, {r['width']}x{r['height']})", "",
+                f"Log: `{r['log_cmd']}`. Load average {tuple(round(x, 2) for x in r['load_start'])} at start, "
+                f"{tuple(round(x, 2) for x in r['load_end'])} at end. Other processes over 20 % CPU at start: "
+                + ("; ".join(_code(b) for b in r.get("busy_start", [])) or "none") + ".", "",
+                "| row | method | ATE Sim(3) | ATE SE(3) | RPE trans | RPE rot deg | Sim(3) scale | wall s "
+                "| predict frames/s | pairs at level 0/1/2 (fallbacks) | notes |",
+                "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for row in r["rows"]:
+            s3, e3 = row["eval"]["sim3"], row["eval"]["se3"]
+            wall = f"{row['wall_s']:.1f}"
+            if "scratch_equiv_s" in row:
+                wall += f" (scratch {row['scratch_equiv_s']:.1f})"
+            fps = (f"{row['predict_fps_video']:.2f} ({row['predict_fps_chunk']:.2f})"
+                   if "predict_fps_video" in row else ("cached" if row["key"] != "v" else "-"))
+            fb = f"{row['levels']} ({row['fallbacks']})" if "levels" in row else "-"
+            note = ""
+            if row["key"] == "v":
+                o = row["open3d"]
+                note = f"{o['failures']} failed pairs of {o['pairs']}; {o['frames_per_s']} pairs/s"
+            elif "peak_rss_mb" in row:
+                note = f"peak RSS {row['peak_rss_mb']:.0f} MB"
+            out.append(f"| ({row['key']}) | {row['label']} | {_f(s3['ate'])} | {_f(e3['ate'])} | "
+                       f"{_f(s3['rpe_trans'], 5)} | {_f(s3['rpe_rot_deg'], 3)} | {_f(s3.get('scale'), 3)} | {wall} | "
+                       f"{fps} | {fb} | {note} |")
+        out += ["", "Commands:", "", "```sh"] + [row["cmd"] for row in r["rows"]] + r["eval_cmds"] + ["```", ""]
+        out += goals(r) + [""]
+    if mono:
+        out += ["## Monocular clips (no depth, no ground truth): where `longdpm run` stops", "",
+                "| clip | import | predictor | rc | message (last line) |", "|---|---|---|---|---|"]
+        for m in mono:
+            for rr in m["runs"] or [{"predictor": "-", "rc": "-", "last_line": m["import_msg"][0]}]:
+                out.append(f"| {m['clip']} | rc {m['import_rc']}: {m['import_msg'][0]} | {rr['predictor']} | "
+                           f"{rr['rc']} | {_code(rr['last_line'])} |")
+        out += ["", "```sh"]
+        for m in mono:
+            out.append(m["import_cmd"])
+            out += [rr["cmd"] for rr in m["runs"]]
+        out += ["```", ""]
+    return "\n".join(out)
+
+
+def goals(r: dict) -> list[str]:
+    rows = {row["key"] + (f"@{row['open3d']['depth_trunc']:g}" if row["key"] == "v" else ""): row
+            for row in r["rows"]}
+    if "i" not in rows:
+        return []
+    ours = rows["i"]["eval"]
+    o3d = [row for row in r["rows"] if row["key"] == "v"]
+    lines = ["Goals:"]
+    if o3d:
+        best = min(o3d, key=lambda row: row["eval"]["se3"]["ate"])
+        b_se3, b_sim3 = best["eval"]["se3"]["ate"], best["eval"]["sim3"]["ate"]
+        trunc = best["open3d"]["depth_trunc"]
+        if r["log"] == "sevenscenes":
+            ok = ours["se3"]["ate"] <= b_se3
+            lines.append(f"- no worse than Open3D (SE(3) ATE): {ours['se3']['ate']:.4f} vs {b_se3:.4f} -> "
+                         f"{'met' if ok else 'NOT met'} (Sim(3): {ours['sim3']['ate']:.4f} vs {b_sim3:.4f})")
+        else:
+            ratio = ours["se3"]["ate"] / b_se3
+            lines.append(f"- LongDPM ATE <= 0.5 x Open3D's (best Open3D, depth_trunc {trunc:g} m; SE(3)): "
+                         f"{ours['se3']['ate']:.4f} / {b_se3:.4f} = {ratio:.2f} -> "
+                         f"{'met' if ratio <= 0.5 else 'NOT met'} (Sim(3): {ours['sim3']['ate'] / b_sim3:.2f})"
+                         + ("" if r["log"] in ("kubric", "odyssey") else " [driving: not a dynamic-heavy goal]"))
+    if "iv" in rows:
+        ch = rows["iv"]["eval"]
+        ok = ours["se3"]["ate"] < ch["se3"]["ate"]
+        lines.append(f"- beats chained frame-to-frame (iv) (SE(3) ATE): {ours['se3']['ate']:.4f} vs "
+                     f"{ch['se3']['ate']:.4f} -> {'met' if ok else 'NOT met'} (Sim(3): {ours['sim3']['ate']:.4f} "
+                     f"vs {ch['sim3']['ate']:.4f})")
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--logs", nargs="+", default=["sevenscenes", "kubric", "odyssey", "driving"],
+                    choices=["sevenscenes", "kubric", "odyssey", "driving"])
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--width", type=int, default=160)
+    ap.add_argument("--height", type=int, default=120)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--results", type=Path, default=Path("/tmp/bench_rgbd_results.md"))
+    ap.add_argument("--no-monocular", action="store_true")
+    ap.add_argument("--no-open3d", action="store_true")
+    ap.add_argument("--render-only", action="store_true", help="rewrite --results from OUT/results.json, run nothing")
+    args = ap.parse_args()
+    if args.render_only:
+        saved = json.loads((args.out / "results.json").read_text())
+        md = markdown(saved["logs"], saved["monocular"], saved["env"])
+        args.results.write_text(md)
+        print(md)
+        return
+    args.out = args.out.resolve()
+    args.out.mkdir(parents=True, exist_ok=True)
+    load_start = tuple(round(x, 2) for x in os.getloadavg())
+    t0 = time.perf_counter()
+    results = []
+    for name in args.logs:
+        results.append(bench_log(name, args.out, args))
+    mono = [] if args.no_monocular else bench_monocular(args.out)
+    total = time.perf_counter() - t0
+    try:
+        import open3d
+
+        o3d_version = open3d.__version__
+    except ImportError:
+        o3d_version = "not installed"
+    libusb = subprocess.run(["dpkg-query", "-W", "-f=${Version}", "libusb-1.0-0"], capture_output=True,
+                            text=True).stdout or "?"
+    busy = busy_processes()
+    env = {"machine": f"{os.cpu_count()} cores, Python {sys.version.split()[0]}",
+           "versions": f"numpy {np.__version__}, open3d {o3d_version}",
+           "load_start": load_start, "load_end": tuple(round(x, 2) for x in os.getloadavg()),
+           "load_note": f"total bench time {total:.0f} s; processes over 20% CPU at the end: "
+                        + ("; ".join(_code(b) for b in busy) if busy else "none"),
+           "libusb": libusb, "open3d": o3d_version,
+           "cmd": ".venv/bin/python benchmarks/bench_rgbd.py " + " ".join(shlex.quote(a) for a in sys.argv[1:])}
+    (args.out / "results.json").write_text(json.dumps({"env": env, "logs": results, "monocular": mono}, indent=1,
+                                                      default=float))
+    md = markdown(results, mono, env)
+    args.results.write_text(md)
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
