@@ -281,7 +281,8 @@ def markdown(results: list[dict], mono: list[dict], env: dict) -> str:
         out += [f"## {r['log']} ({r['frames']} frames, {r['width']}x{r['height']})", "",
                 f"Log: `{r['log_cmd']}`. Load average {tuple(round(x, 2) for x in r['load_start'])} at start, "
                 f"{tuple(round(x, 2) for x in r['load_end'])} at end. Other processes over 20 % CPU at start: "
-                + ("; ".join(_code(b) for b in r.get("busy_start", [])) or "none") + ".", "",
+                + (("; ".join(_code(b) for b in r["busy_start"]) or "none") if "busy_start" in r else "not recorded")
+                + ".", "",
                 "| row | method | ATE Sim(3) | ATE SE(3) | RPE trans | RPE rot deg | Sim(3) scale | wall s "
                 "| predict frames/s | pairs at level 0/1/2 (fallbacks) | notes |",
                 "|---|---|---|---|---|---|---|---|---|---|---|"]

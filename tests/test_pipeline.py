@@ -111,6 +111,11 @@ def test_export_tum_one_pose_per_frame_and_eval(kubric_run, tmp_path, capsys):
     assert {"ate", "rpe_trans", "rpe_rot_deg", "boundary_jump"} <= set(metrics)
     assert all(np.isfinite(metrics[k]) for k in ("ate", "rpe_trans", "rpe_rot_deg"))
     assert (run_dir / "eval" / "trajectory.png").stat().st_size > 1000
+    assert metrics["align"] == "sim3"
+    assert run_cli("eval", run_dir, "--json", "--se3") == 0
+    se3 = json.loads(capsys.readouterr().out)
+    assert se3["align"] == "se3" and (run_dir / "eval" / "metrics_se3.json").exists()
+    assert json.loads((run_dir / "eval" / "metrics.json").read_text())["align"] == "sim3"
 
 
 def test_world_mcap_opens_and_carries_provenance(kubric_run):

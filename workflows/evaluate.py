@@ -53,7 +53,8 @@ def boundary_jump(run_dir: str | Path) -> float:
 
 
 def evaluate_run(run_dir: str | Path, align: str = "sim3") -> dict:
-    """Metrics of a run against its log's /gt/ poses; writes eval/metrics.json and eval/trajectory.png."""
+    """Metrics of a run against its log's /gt/ poses; writes eval/metrics.json and eval/trajectory.png
+    (eval/metrics_se3.json and eval/trajectory_se3.png for ``align="se3"``)."""
     from stages.eval.plot import plot_trajectory_topdown
     from stages.geometry.trajectory_metrics import evaluate_poses
     from stages.io.ground_truth import has_ground_truth, read_gt_poses
@@ -69,16 +70,18 @@ def evaluate_run(run_dir: str | Path, align: str = "sim3") -> dict:
         ev = evaluate_poses(gt_times / 1e9, T_gt, times / 1e9, T_est, align=align)
     except ValueError as e:
         raise InputError(f"cannot evaluate {run_dir}: {e}") from e
-    metrics = dict(ev.metrics)
+    metrics = dict(ev.metrics, align=align)
     jump = boundary_jump(run_dir)
     metrics["boundary_jump_world"] = jump
     metrics["boundary_jump"] = jump * float(ev.alignment.scale)  # in ground-truth units (metres)
     out = store.root / "eval"
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "metrics.json", json.dumps(metrics, indent=2, sort_keys=True))
-    plot_trajectory_topdown(out / "trajectory.png", ev.positions_ref, ev.positions_est_aligned,
+    suffix = "" if align == "sim3" else f"_{align}"  # the default alignment keeps the plain names
+    write_text_atomic(out / f"metrics{suffix}.json", json.dumps(metrics, indent=2, sort_keys=True))
+    png = out / f"trajectory{suffix}.png"
+    plot_trajectory_topdown(png, ev.positions_ref, ev.positions_est_aligned,
                             f"{Path(source).name}: estimate ({align}-aligned) vs ground truth", metrics)
-    metrics["report"] = str(out / "trajectory.png")
+    metrics["report"] = str(png)
     return metrics
 
 
