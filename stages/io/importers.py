@@ -99,28 +99,26 @@ def _check_max_frames(max_frames: Any, importer: str) -> int | None:
     return int(max_frames)
 
 
-def _check_positive(name: str, value: Any, importer: str) -> float | None:
+def _check_number(name: str, value: Any, importer: str, positive: bool) -> float | None:
+    """None stays None; otherwise a finite float (and > 0 when ``positive``), else one-line ConfigError."""
     if value is None:
         return None
     try:
         v = float(value)
     except (TypeError, ValueError):
         v = float("nan")
-    if not np.isfinite(v) or v <= 0:
-        raise ConfigError(f"{importer}: {name}={value!r} is invalid; pass a positive number")
+    if not np.isfinite(v) or (positive and v <= 0):
+        raise ConfigError(f"{importer}: {name}={value!r} is invalid; pass a "
+                          f"{'positive' if positive else 'finite'} number" + ("" if positive else " (pixels)"))
     return v
+
+
+def _check_positive(name: str, value: Any, importer: str) -> float | None:
+    return _check_number(name, value, importer, positive=True)
 
 
 def _check_finite(name: str, value: Any, importer: str) -> float | None:
-    if value is None:
-        return None
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        v = float("nan")
-    if not np.isfinite(v):
-        raise ConfigError(f"{importer}: {name}={value!r} is invalid; pass a finite number (pixels)")
-    return v
+    return _check_number(name, value, importer, positive=False)
 
 
 def _K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
