@@ -13,9 +13,9 @@ from pydantic import Field
 from pipeline.params import StageParams
 from pipeline.stage import ArtifactSpec, Stage, StageContext
 from schemas.pairs import overlap
-from schemas.tables import column, make_table, read_table, write_table
-from stages.geometry.sim3 import Sim3
+from schemas.tables import make_table, write_table
 from stages.geometry.tracklets import associate, dynamic_candidates
+from stages.register import read_pair_sim3
 
 TRACK_ID_CHUNK_SHIFT = 32
 
@@ -63,11 +63,7 @@ class AssociateStage(Stage):
         _, _, ranges = chunk_ranges(ctx)
         lo, hi = overlap(ranges[a], ranges[b])
         times = list(range(lo, hi + 1))
-        pair = read_table(ctx.input("register", f"pair-{ctx.index:05d}", "pair.parquet"), "pair_transforms")
-        from schemas.geometry_np import quat_xyzw_to_matrix
-
-        S_a_b = Sim3(scale=float(column(pair, "scale")[0]), R=quat_xyzw_to_matrix(column(pair, "quat_xyzw")[0]),
-                     t=column(pair, "translation")[0])
+        S_a_b = read_pair_sim3(ctx.input("register", f"pair-{ctx.index:05d}", "pair.parquet"))
         sa, sb = ranges[a][0], ranges[b][0]
         maps_a = read_pointmaps(ctx.input("predict", f"chunk-{a:05d}", "pointmaps.mcap"), {(sa, t) for t in times})
         maps_b = read_pointmaps(ctx.input("predict", f"chunk-{b:05d}", "pointmaps.mcap"), {(sb, t) for t in times})

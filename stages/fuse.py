@@ -19,11 +19,10 @@ from pipeline.stage import ArtifactSpec, Stage, StageContext
 from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import CAMERA_FRAME, WORLD_FRAME
-from schemas.geometry_np import quat_xyzw_to_matrix
 from schemas.mcap_io import McapArtifactWriter
-from schemas.tables import column, make_table, pose_columns, read_table, write_table
+from schemas.tables import make_table, pose_columns, write_table
 from stages.geometry.fusion import chain_to_world, frame_owner
-from stages.geometry.sim3 import Sim3
+from stages.register import read_pair_sim3
 
 
 class FuseParams(StageParams):
@@ -33,12 +32,6 @@ class FuseParams(StageParams):
     """Points per frame in the Foxglove world cloud (a regular pixel grid)."""
     preview_min_confidence: float = Field(1.0, ge=0)
     """Preview points need at least this confidence (confidences are >= 1, V-DPM style)."""
-
-
-def read_pair_sim3(path) -> Sim3:
-    t = read_table(path, "pair_transforms")
-    return Sim3(scale=float(column(t, "scale")[0]), R=quat_xyzw_to_matrix(column(t, "quat_xyzw")[0]),
-                t=column(t, "translation")[0])
 
 
 class FuseStage(Stage):

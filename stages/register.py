@@ -13,10 +13,12 @@ from pipeline.stage import ArtifactSpec, Stage, StageContext
 from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import chunk_frame
+from schemas.geometry_np import quat_xyzw_to_matrix
 from schemas.mcap_io import McapArtifactWriter
 from schemas.pairs import overlap
-from schemas.tables import make_table, write_table
+from schemas.tables import column, make_table, read_table, write_table
 from stages.geometry.overlap_registration import OverlapEvidence, PairRegistration, RegistrationParams, register_pair
+from stages.geometry.sim3 import Sim3
 
 ANCHOR_RGB = np.array([40, 200, 60], np.uint8)
 SUPPORT_RGB = np.array([230, 40, 40], np.uint8)
@@ -30,6 +32,13 @@ def pair_row(index: int, a: int, b: int, n_frames: int, r: PairRegistration) -> 
             "quat_xyzw": S.quat_xyzw[None], "translation": np.asarray(S.t)[None], "overlap_frames": [n_frames],
             "n_anchors": [r.n_anchors], "n_supports": [r.n_supports], "residual_before": [r.residual_before],
             "residual_after": [r.residual_after], "inlier_ratio": [r.inlier_ratio]}
+
+
+def read_pair_sim3(path) -> Sim3:
+    """S_a_b from a committed pair.parquet."""
+    t = read_table(path, "pair_transforms")
+    return Sim3(scale=float(column(t, "scale")[0]), R=quat_xyzw_to_matrix(column(t, "quat_xyzw")[0]),
+                t=column(t, "translation")[0])
 
 
 class RegisterStage(Stage):

@@ -32,9 +32,9 @@ def boundary_jump(run_dir: str | Path) -> float:
 
     Needs no ground truth; in world units (the first chunk's arbitrary scale).
     """
-    from stages.fuse import read_pair_sim3
     from stages.geometry.fusion import chain_to_world
     from stages.io.pointmaps import read_cameras
+    from stages.register import read_pair_sim3
 
     store = RunStore(run_dir)
     chunks = read_table(store.output("chunk", "video", "chunks.parquet"), "chunks")

@@ -119,13 +119,15 @@ def run(rs: RunSetup, runtime: Runtime = Runtime(), echo: Callable[[str], None] 
         planned = plan_stage(stage, rs.params[stage.name].hashed(), rs.source, n or 0, fps, BY_NAME, store)
         todo = [u for u in planned if u.state != "fresh"]
         causes = sorted({f"{u.state} ({u.cause})" for u in todo})
-        if todo and stage.name != "fuse" and len(todo) > 1:
+        # Many units: one bar over them. A single unit gets the bar to report its own inner progress.
+        per_unit = len(todo) > 1
+        if per_unit:
             progress.start(stage.name, len(todo))
         for u in todo:
-            execute_unit(rs, u, runtime, progress if stage.name == "fuse" else Progress.disabled())
-            if len(todo) > 1 and stage.name != "fuse":
+            execute_unit(rs, u, runtime, Progress.disabled() if per_unit else progress)
+            if per_unit:
                 progress.advance()
-        if todo and len(todo) > 1 and stage.name != "fuse":
+        if per_unit:
             progress.finish()
         seconds = time.perf_counter() - t0
         outputs = [str(store.unit_dir(stage.name, u.key) / a.filename) for u in planned

@@ -113,12 +113,10 @@ def _check_number(name: str, value: Any, importer: str, positive: bool) -> float
     return v
 
 
-def _check_positive(name: str, value: Any, importer: str) -> float | None:
-    return _check_number(name, value, importer, positive=True)
-
-
-def _check_finite(name: str, value: Any, importer: str) -> float | None:
-    return _check_number(name, value, importer, positive=False)
+def _check_intrinsics(fx: Any, fy: Any, cx: Any, cy: Any, importer: str) -> tuple[float | None, ...]:
+    """Validated optional intrinsics overrides: focal lengths positive, principal point finite (pixels)."""
+    return (_check_number("fx", fx, importer, positive=True), _check_number("fy", fy, importer, positive=True),
+            _check_number("cx", cx, importer, positive=False), _check_number("cy", cy, importer, positive=False))
 
 
 def _K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -347,8 +345,7 @@ def import_tum(src: str | os.PathLike, out: str | os.PathLike, max_frames: int |
     name = "import-tum"
     out_p = _check_out(out, name)
     max_frames = _check_max_frames(max_frames, name)
-    fx, fy = _check_positive("fx", fx, name), _check_positive("fy", fy, name)
-    cx, cy = _check_finite("cx", cx, name), _check_finite("cy", cy, name)
+    fx, fy, cx, cy = _check_intrinsics(fx, fy, cx, cy, name)
     src_p = _require_dir(Path(src), "TUM sequence folder", "pass the extracted rgbd_dataset_freiburg* folder")
     root = _tum_root(src_p)
 
@@ -475,8 +472,7 @@ def import_sevenscenes(src: str | os.PathLike, out: str | os.PathLike, max_frame
     name = "import-sevenscenes"
     out_p = _check_out(out, name)
     max_frames = _check_max_frames(max_frames, name)
-    fx, fy = _check_positive("fx", fx, name), _check_positive("fy", fy, name)
-    cx, cy = _check_finite("cx", cx, name), _check_finite("cy", cy, name)
+    fx, fy, cx, cy = _check_intrinsics(fx, fy, cx, cy, name)
     src_p = _require_dir(Path(src), "7-Scenes folder", "pass a 7-Scenes seq-XX folder")
     root = _sevenscenes_root(src_p)
 
@@ -586,9 +582,8 @@ def import_frames(src: str | os.PathLike, out: str | os.PathLike, fx: float | No
     name = "import-frames"
     out_p = _check_out(out, name)
     max_frames = _check_max_frames(max_frames, name)
-    fx, fy = _check_positive("fx", fx, name), _check_positive("fy", fy, name)
-    cx, cy = _check_finite("cx", cx, name), _check_finite("cy", cy, name)
-    fps = _check_positive("fps", fps, name)
+    fx, fy, cx, cy = _check_intrinsics(fx, fy, cx, cy, name)
+    fps = _check_number("fps", fps, name, positive=True)
     if fx is None and (fy, cx, cy) != (None, None, None):
         raise ConfigError(f"{name}: fy/cx/cy were given without fx; pass fx too (or none of them)")
     src_p = Path(src)
