@@ -91,6 +91,8 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--width", type=int, default=128)
     reg.add_argument("--height", type=int, default=96)
     reg.add_argument("--scenes", nargs="+", default=["kubric", "odyssey", "driving"])
+    reg.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="extra param override for every run, e.g. predict.oracle.camera_dynamic_gain=0")
 
     p = sub.add_parser("config", help="configuration")
     csub = p.add_subparsers(dest="config_command", required=True)
@@ -246,7 +248,8 @@ def cmd_import(args) -> int:
 def cmd_bench(args) -> int:
     from workflows.bench_registration import run_benchmark
 
-    run_benchmark(Path(args.out), args.frames, args.seeds, args.width, args.height, args.scenes)
+    run_benchmark(Path(args.out), args.frames, args.seeds, args.width, args.height, args.scenes,
+                  overrides=args.overrides)
     print(f"wrote {Path(args.out) / 'registration.md'} and registration.png")
     return 0
 

@@ -43,7 +43,7 @@ def read_pair_sim3(path) -> Sim3:
 
 class RegisterStage(Stage):
     name = "register"
-    version = "2"
+    version = "3"
     Params = RegistrationParams
     upstream = ("chunk", "predict")
     unit_kind = "pair"

@@ -48,3 +48,22 @@ def test_same_seed_same_errors(tiny_logs):
     c, _ = chunk_prediction(str(tiny_logs("kubric")), ranges, 1, OracleParams(seed=4))
     key = (12, 12)
     assert np.array_equal(a.points[key], b.points[key]) and not np.array_equal(a.points[key], c.points[key])
+
+
+def test_camera_head_absorbs_a_share_of_the_moving_objects_motion(tiny_logs):
+    """camera_dynamic_gain: exact cameras at gain 0; the error grows with the gain (linearly for small motions),
+    is zero at the chunk's first frame and leaves the point maps untouched."""
+    from workflows.oracle_report import chunk_prediction
+    from stages.chunk import plan_chunks
+
+    ranges = plan_chunks(40, 16, 4)
+    preds = {g: chunk_prediction(str(tiny_logs("kubric")), ranges, 1, EXACT.model_copy(
+        update={"camera_dynamic_gain": g, "scale_range": (1.0, 1.0)})) for g in (0.0, 0.5, 1.0)}
+    gt = preds[0.0][1]
+    T_true = np.linalg.inv(gt[0].T_world_cam) @ np.stack([g.T_world_cam for g in gt])
+    err = {g: np.linalg.norm(p.T_chunk_cam[:, :3, 3] - T_true[:, :3, 3], axis=1) for g, (p, _) in preds.items()}
+    assert err[0.0].max() < 1e-9
+    assert err[1.0][0] < 1e-9 and err[1.0][-1] > 1e-3
+    np.testing.assert_allclose(err[0.5][1:], 0.5 * err[1.0][1:], rtol=0.05)
+    key = next(iter(preds[1.0][0].points))
+    assert np.array_equal(preds[0.0][0].points[key], preds[1.0][0].points[key])

@@ -112,7 +112,7 @@ def assert_sane(r, shape=(H, W)) -> None:
 # ------------------------------------------------------------------------------------------------ params
 def test_params_defaults_and_validation():
     p = RegistrationParams()
-    assert p.method == "static-irls" and p.irls_kernel == "huber" and p.irls_iterations == 5
+    assert p.method == "static-irls" and p.irls_kernel == "cauchy" and p.irls_iterations == 5
     for bad in (dict(gamma_stat=0.0), dict(gamma_c=-0.1), dict(min_anchors=2), dict(min_spread=17),
                 dict(method="icp"), dict(irls_kernel="tukey"), dict(max_points=0), dict(unknown=1)):
         with pytest.raises(ValidationError):
@@ -190,6 +190,24 @@ def test_static_recovers_planted_sim3_with_a_large_moving_object():
     err_all = np.linalg.norm(ra.S_a_b.apply(np.zeros(3)) - S_TRUE.t) + abs(ra.S_a_b.scale / S_TRUE.scale - 1)
     assert err_all > 10 * err_static and err_all > 0.1
     assert ra.residual_after > 3 * r.residual_after
+
+
+def test_camera_centre_share_blends_the_translation_estimates():
+    """share 0 is eq. 2 alone (blind to the cameras); share 1 places the overlap camera centres; 0.5 is midway."""
+    ev = planted(noise=0.0005)
+    shift_b = np.array([0.02, -0.01, 0.03])  # chunk b's predicted camera centres are off by a common shift
+    T_b = ev.T_b_cam.copy()
+    T_b[:, :3, 3] += shift_b
+    ev = OverlapEvidence(ev.frames, ev.maps_a, ev.maps_b, ev.T_a_cam, T_b)
+    fits = {share: run(ev, "static-irls", camera_centre_share=share).S_a_b for share in (0.0, 0.5, 1.0)}
+    np.testing.assert_allclose(fits[0.0].t, S_TRUE.t, atol=0.01)
+    S1 = fits[1.0]
+    np.testing.assert_allclose(S1.t, (ev.T_a_cam[:, :3, 3] - S1.scale * T_b[:, :3, 3] @ S1.R.T).mean(axis=0), atol=1e-9)
+    pulled = -S1.scale * S1.R @ shift_b  # the camera estimate absorbs the shift, mapped into chunk a
+    np.testing.assert_allclose(S1.t - fits[0.0].t, pulled, atol=2e-3 * np.linalg.norm(pulled) + 1e-4)
+    np.testing.assert_allclose(fits[0.5].t, 0.5 * (fits[0.0].t + fits[1.0].t), atol=1e-9)
+    assert all(rot_err_deg(S.R, fits[0.0].R) < 1e-9 and S.scale == fits[0.0].scale for S in fits.values())
+    assert "from the overlap camera centres" in run(ev, "static").fallback_reason
 
 
 def test_identity_pair_is_recovered_exactly():

@@ -17,16 +17,20 @@ import numpy as np
 
 from pipeline.params import Runtime
 
-METHODS = ["base-window", "all-pixels", "all-pixels-irls", "static", "static-irls"]
+METHODS = ["base-window", "all-pixels", "all-pixels-irls", "static", "static-irls", "static-irls-eq2"]
+"""Variants: a ``register.method`` value, or ``static-irls-eq2`` = (e) with the anchor fit's own translation."""
+VARIANT_SETS = {"static-irls-eq2": ["register.method=static-irls", "register.camera_centre_share=0"]}
 LABELS = {"base-window": "(a) base-window pose chain", "all-pixels": "(b) all-pixel Sim(3), unweighted",
           "all-pixels-irls": "(c) all-pixel, conf-weighted + Huber IRLS (VGGT-Long)",
-          "static": "(d) static-aware anchors (paper)", "static-irls": "(e) static-aware + IRLS"}
+          "static": "(d) static-aware anchors (paper)", "static-irls": "(e) static-aware + IRLS",
+          "static-irls-eq2": "(e') = (e), translation from the anchors alone (camera_centre_share=0)"}
 SCENES = ["kubric", "odyssey", "driving"]
 METRICS = ["ate", "rpe_trans", "rpe_rot_deg", "boundary_jump"]
 
 
 def run_benchmark(out: Path, frames: int = 300, seeds: list[int] = (0, 1, 2), width: int = 128, height: int = 96,
-                  scenes: list[str] = SCENES, methods: list[str] = METHODS, echo=print) -> dict:
+                  scenes: list[str] = SCENES, methods: list[str] = METHODS, overrides: list[str] = (),
+                  echo=print) -> dict:
     from stages.synth.writer import synthesize
     from workflows import local
     from workflows.evaluate import evaluate_run
@@ -41,7 +45,8 @@ def run_benchmark(out: Path, frames: int = 300, seeds: list[int] = (0, 1, 2), wi
                 synthesize(str(log), scene, frames, seed, width, height)
             run_dir = out / f"run-{log.stem}"
             for method in methods:
-                rs = local.setup(log, run_dir, None, [f"register.method={method}"])
+                sets = VARIANT_SETS.get(method, [f"register.method={method}"])
+                rs = local.setup(log, run_dir, None, [*overrides, *sets])
                 local.run(rs, Runtime(progress="off"), echo=quiet)
                 m = evaluate_run(run_dir)
                 levels = _fallback_levels(run_dir)
@@ -93,7 +98,7 @@ def plot(results: dict, path: Path) -> None:
         names = list(per_method)
         means = [np.mean([r["ate"] for r in per_method[m]]) for m in names]
         stds = [np.std([r["ate"] for r in per_method[m]]) for m in names]
-        ax.bar(range(len(names)), means, yerr=stds, color=["#999", "#bbb", "#888", "#2a7", "#1a5"][:len(names)])
+        ax.bar(range(len(names)), means, yerr=stds, color=["#999", "#bbb", "#888", "#2a7", "#1a5", "#7c9"][:len(names)])
         ax.set_xticks(range(len(names)), [LABELS[m].split(")")[0] + ")" for m in names])
         ax.set_title(f"{scene}: ATE (mean ± std over seeds)")
     fig.tight_layout()

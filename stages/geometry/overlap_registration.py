@@ -12,9 +12,18 @@ Methods (``RegistrationParams.method``):
 - ``all-pixels``: baseline (b), unweighted Umeyama on every pixel of the own-time maps ``P_tau(tau)`` of all overlap
   frames, no confidence gate. Level 1.
 - ``all-pixels-irls``: baseline (c), VGGT-Long's ``weighted_align_point_maps``: keep pixels whose own-time
-  confidences both exceed ``0.1 x min(median c_a, median c_b)``, weights ``sqrt(c_a c_b)``, Huber/Cauchy IRLS. Level 1.
+  confidences both exceed ``0.1 x min(median c_a, median c_b)``, weights ``sqrt(c_a c_b)``, VGGT-Long's Huber IRLS
+  (delta 0.1 x median depth, 5 iterations; fixed, it is the baseline's definition). Level 1.
 - ``static``: eq. 1-2 of the paper, closed-form weighted Umeyama on the static anchors, with the fallback hierarchy.
-- ``static-irls``: ``static`` whose fits (level 0 and level 1) are refined by IRLS.
+- ``static-irls``: ``static`` whose fits (level 0 and level 1) are refined by IRLS (``irls_kernel``,
+  ``irls_delta_rel``, ``irls_iterations``).
+
+Translation of the static methods (``camera_centre_share``). The anchor fit pivots at the anchors' centroid,
+metres in front of the cameras, so its rotation error moves the overlap cameras by lever arm x angle; the
+predicted overlap camera centres give a second estimate of t for the fit's s and R, ``mean_tau(c_a - s R c_b)``
+(the pose term of the paper's joint refinement, eq. 8, "prevents the refined transform from drifting"), which
+carries the camera head's error instead. The returned t is ``(1 - share) t_anchors + share t_cameras``; 0 is eq. 2
+alone, 1 the camera centres alone.
 
 Static anchors (eq. 1), per chunk k in {a, b}, for every source frame tau in Omega and pixel u:
 
@@ -62,7 +71,12 @@ ordinary pixels under its jitter); ``gamma_stat = 0.01`` sits above the static j
 overlap) and well below the displacement of a walking person over 4 frames at 30 fps (~3 % of depth), so slow
 movers are caught too (chosen on the tuning seed 100, never on the reported seeds 0-2: on odyssey 0.02 -> 0.01
 lowered static-irls ATE from 0.053 to 0.047); ``min_anchors = 200`` / ``min_spread = 4`` of 16 cells reject a corner patch;
-``irls_delta_rel = 0.1`` and 5 iterations are VGGT-Long's (its units are ~ the mean depth); ``max_points = 1e5``
+``irls_kernel = cauchy`` with ``irls_delta_rel = 0.01`` (= ``gamma_stat``: a static point seen by both chunks
+disagrees by about 1 % of depth, a misplaced slow mover that passed the rigidity test by several %, and the
+redescending kernel all but ignores it; VGGT-Long's Huber at 0.1 x depth keeps it at full weight) and
+``camera_centre_share = 0.5`` (equal weight to the two translation estimates, no prior on which errs more) were
+chosen on the tuning seeds 100-102 of odyssey (static-irls ATE 0.058 -> 0.048 for the kernel, -> 0.043 with the
+share; base-window 0.046), never on the reported seeds 0-2; ``max_points = 1e5``
 keeps the statistical error of a fit far below the predictor's (~1e-4 relative) at ~5 ms per Umeyama.
 
 Speed: the rigidity test is exact but cheap: per (chunk, tau) it computes the radius ``r = max_t ||P(t) - P(tau)||``
@@ -94,6 +108,8 @@ SPREAD_CELL_FRACTION = 0.01
 """A grid cell is occupied when at least this share of its (tau, pixel) slots are anchors."""
 VGGT_LONG_CONF_FACTOR = 0.1
 """VGGT-Long's confidence gate: both confidences > 0.1 x min(median c_a, median c_b) (baseline all-pixels-irls)."""
+VGGT_LONG_IRLS = {"kernel": "huber", "delta_rel": 0.1, "iterations": 5}
+"""VGGT-Long's IRLS Sim(3) (Huber, delta 0.1 in units of ~ the mean depth, at most 5 iterations): baseline (c)."""
 UNINFORMATIVE_EXCESS = 1e-6
 """Median excess confidence (cbar - 1) at or below which the confidence gate is disabled (carries no information)."""
 
@@ -119,12 +135,15 @@ class RegistrationParams(StageParams):
     principal spreads): near-collinear point sets do not determine the rotation and fall to the next level."""
     max_scale_ratio: float = Field(1e3, gt=1.0)
     """A fit is sane when its scale is within [1/max_scale_ratio, max_scale_ratio] x the median-depth ratio."""
-    irls_kernel: Literal["huber", "cauchy"] = "huber"
-    """Robust kernel of the IRLS methods (VGGT-Long uses Huber)."""
-    irls_delta_rel: float = Field(0.1, gt=0.0)
-    """IRLS kernel width relative to chunk a's median overlap depth (VGGT-Long: 0.1 in its normalised units)."""
+    irls_kernel: Literal["huber", "cauchy"] = "cauchy"
+    """Robust kernel of static-irls (all-pixels-irls always uses VGGT-Long's Huber)."""
+    irls_delta_rel: float = Field(0.01, gt=0.0)
+    """static-irls kernel width relative to chunk a's median overlap depth (all-pixels-irls: VGGT-Long's 0.1)."""
     irls_iterations: int = Field(5, ge=0)
-    """IRLS re-solves after the initial weighted Umeyama (VGGT-Long: at most 5)."""
+    """static-irls re-solves after the initial weighted Umeyama (all-pixels-irls: VGGT-Long's 5)."""
+    camera_centre_share: float = Field(0.5, ge=0.0, le=1.0)
+    """Weight of the overlap camera centres' translation estimate against the anchor fit's in the static methods'
+    translation (0: eq. 2 alone, 1: camera centres alone; see the module docstring)."""
     inlier_threshold_rel: float = Field(0.05, gt=0.0)
     """A fit point is an inlier when its residual is below this fraction of chunk a's median overlap depth."""
     max_points: int = Field(100_000, ge=3)
@@ -375,9 +394,10 @@ def _rms_rel(src: np.ndarray, dst: np.ndarray, S: Sim3, unit: float) -> tuple[fl
     return float(np.sqrt(np.mean(rel ** 2))), rel
 
 
-def _fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None, irls: bool, p: RegistrationParams,
+def _fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None, irls: dict | None, p: RegistrationParams,
          med_a: float, s_ref: float, check_condition: bool = True) -> _Fit:
-    """Weighted Umeyama (or IRLS), then the finite / scale / conditioning checks; never raises for bad data."""
+    """Weighted Umeyama (or IRLS with ``irls`` = kernel, delta_rel, iterations), then the finite / scale /
+    conditioning checks; never raises for bad data."""
     if len(src) < 3:
         return _Fit(None, src, dst, f"only {len(src)} points")
     if check_condition:
@@ -387,8 +407,8 @@ def _fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None, irls: bool, p: 
                                         f"{p.max_condition:g})")
     try:
         if irls:
-            S, _ = irls_sim3(src, dst, w, kernel=p.irls_kernel, delta=p.irls_delta_rel * med_a,
-                             iterations=p.irls_iterations)
+            S, _ = irls_sim3(src, dst, w, kernel=irls["kernel"], delta=irls["delta_rel"] * med_a,
+                             iterations=irls["iterations"])
         else:
             S = umeyama_sim3(src, dst, w)
     except ValueError as exc:
@@ -400,6 +420,12 @@ def _fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None, irls: bool, p: 
         return _Fit(None, src, dst, f"scale {S.scale:.3g} is {ratio:.3g} x the depth-ratio estimate {s_ref:.3g} "
                                     f"(outside 1/{p.max_scale_ratio:g}..{p.max_scale_ratio:g})")
     return _Fit(S, src, dst, "")
+
+
+def _blend_camera_translation(S: Sim3, T_a: np.ndarray, T_b: np.ndarray, share: float) -> Sim3:
+    """``S`` with t = (1 - share) t + share mean_tau(c_a - s R c_b); ``T_a``, ``T_b``: (|Omega|, 4, 4) poses."""
+    t_cam = (T_a[:, :3, 3] - S.scale * T_b[:, :3, 3] @ S.R.T).mean(axis=0)
+    return Sim3(S.scale, S.R, (1.0 - share) * np.asarray(S.t) + share * t_cam)
 
 
 # ------------------------------------------------------------------------------------------------ main
@@ -442,7 +468,7 @@ def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegist
         reasons.append("base-window: predicted overlap camera poses by design")
     elif p.method == "all-pixels":
         src, dst = all_pixel_pairs()
-        fit = _fit(src, dst, None, False, p, med_a, s_depth, check_condition=False)
+        fit = _fit(src, dst, None, None, p, med_a, s_depth, check_condition=False)
         n_points, level = O * N, 1
         reasons.append(f"all-pixels: unweighted Umeyama on all {O * N} overlap pixels of {O} frame(s), no "
                        "confidence gate")
@@ -452,14 +478,15 @@ def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegist
         thr = VGGT_LONG_CONF_FACTOR * min(_median(ca), _median(cb))
         idx = np.flatnonzero((ca > thr) & (cb > thr))
         src, dst, w = weighted_pairs(idx)
-        fit = _fit(src, dst, w, True, p, med_a, s_depth, check_condition=False)
+        fit = _fit(src, dst, w, VGGT_LONG_IRLS, p, med_a, s_depth, check_condition=False)
         n_points, level = idx.size, 1
         reasons.append(f"all-pixels-irls (VGGT-Long): {idx.size} of {O * N} pixels with both confidences > "
                        f"{VGGT_LONG_CONF_FACTOR:g} x min median confidence ({thr:.3g}), sqrt(c_a c_b) weights, "
-                       f"{p.irls_kernel} IRLS delta {p.irls_delta_rel:g} x median depth, {p.irls_iterations} "
-                       "iterations")
+                       f"{VGGT_LONG_IRLS['kernel']} IRLS delta {VGGT_LONG_IRLS['delta_rel']:g} x median depth, "
+                       f"{VGGT_LONG_IRLS['iterations']} iterations")
     else:  # static, static-irls
-        irls = p.method == "static-irls"
+        irls = ({"kernel": p.irls_kernel, "delta_rel": p.irls_delta_rel, "iterations": p.irls_iterations}
+                if p.method == "static-irls" else None)
         cbar_a = np.stack([sum(_as_f32(ev.maps_a[(tau, t)][1]) for t in frames) for tau in frames]) / np.float32(O)
         cbar_b = np.stack([sum(_as_f32(ev.maps_b[(tau, t)][1]) for t in frames) for tau in frames]) / np.float32(O)
         ok_a, inf_a = confidence_gate(cbar_a, p.gamma_c)
@@ -517,6 +544,9 @@ def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegist
 
     if fit is not None and fit.S is not None:
         S, src, dst = fit.S, fit.src, fit.dst
+        if p.method in ("static", "static-irls") and p.camera_centre_share > 0:
+            S = _blend_camera_translation(S, T_a, T_b, p.camera_centre_share)
+            reasons.append(f"translation {p.camera_centre_share:g} from the overlap camera centres")
     else:
         if fit is not None and p.method in ("all-pixels", "all-pixels-irls"):
             reasons.append(fit.why_not)

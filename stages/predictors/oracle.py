@@ -13,6 +13,15 @@ s_k..e_k (u_tau = (tau - s_k) / (S - 1) in [0, 1] is the position inside the chu
    camera, which defines the chunk frame):
    a camera head is a separate estimate that is not exactly consistent with the dense point maps (VGGT-style
    models predict both; their point maps are the denser, better-constrained output).
+   The camera head is also misled by moving objects (``camera_dynamic_gain``): it regresses one global motion
+   from every pixel, so it absorbs a fraction of the motion a static-world fit would attribute to the camera.
+   For frame tau that fit is the rigid A_tau (Kabsch, every pixel equally) taking the frame's surface points at
+   time tau onto the same physical points at the chunk's first time s_k: the identity for a static frame,
+   growing with the moving share and their motion since s_k. The predicted camera is A_tau^gain applied to it
+   (rotation vector and translation scaled by the gain). 0 is a head that separates motion perfectly, 1 one
+   that assumes a static world (the DUSt3R failure MonST3R documents); the paper's premise is that dynamic
+   content corrupts predicted poses (its TUM-dynamics discussion). The point maps of static pixels, placed by
+   their own depth and texture, do not get this error.
 3. Depth error along each camera ray, relative to depth: a spatially smooth random field (``field_std``,
    correlation length ~ image width / ``field_cells``), correlated in space and time. A share
    ``field_image_share`` of its variance is determined by the frame itself (keyed by log and frame, varying
@@ -49,6 +58,7 @@ import numpy as np
 from pydantic import Field
 
 from pipeline.params import StageParams
+from stages.geometry.sim3 import umeyama_sim3
 from stages.predictors.base import ChunkInput, ChunkPrediction
 
 
@@ -65,6 +75,10 @@ class OracleParams(StageParams):
     """Independent per-frame rotation error of the predicted camera (not of its point map), degrees."""
     camera_trans_rel: float = Field(0.004, ge=0)
     """Independent per-frame translation error of the predicted camera, relative to the median depth."""
+    camera_dynamic_gain: float = Field(0.25, ge=0, le=1)
+    """Fraction of the static-world fit's apparent ego-motion (moving objects' motion since the chunk's first
+    frame, see the module docstring) that the predicted camera absorbs: 0 separates motion perfectly, 1 assumes
+    a static world. 0.25 was fixed a priori (a model trained on dynamic data separates most motion, not all)."""
     iid_std: float = Field(0.005, ge=0)
     """Independent per-pixel depth noise, relative to depth."""
     field_std: float = Field(0.01, ge=0)
@@ -144,6 +158,31 @@ def _boundary_mask(depth: np.ndarray, px: int) -> np.ndarray:
     if px > 0:
         jump = cv2.dilate(jump.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0
     return jump
+
+
+def _absorbed_motion(g, g_first, T_chunk_world: np.ndarray, gain: float, stride: int = 4) -> np.ndarray:
+    """(4, 4) chunk-frame rigid motion a camera head absorbs from frame ``g``'s moving objects (module doc, 2.).
+
+    The static-world fit A maps the frame's surface points at its own time onto where the same points were at
+    the chunk's first frame ``g_first`` (every ``stride``-th pixel, equal weights); returns A^gain.
+    """
+    from stages.geometry.rest_pose import points_at_time
+
+    if gain == 0.0:
+        return np.eye(4)
+    rest, ids = g.rest_xyz[::stride, ::stride], g.object_id[::stride, ::stride]
+    now = points_at_time(rest, ids, g.world_from_rest).reshape(-1, 3)
+    then = points_at_time(rest, ids, g_first.world_from_rest).reshape(-1, 3)
+    ok = np.isfinite(now).all(axis=1) & np.isfinite(then).all(axis=1)
+    if ok.sum() < 3:
+        return np.eye(4)
+    R, t = T_chunk_world[:3, :3], T_chunk_world[:3, 3]
+    A = umeyama_sim3(now[ok] @ R.T + t, then[ok] @ R.T + t, with_scale=False)
+    rotvec = cv2.Rodrigues(np.asarray(A.R, np.float64))[0]
+    out = np.eye(4)
+    out[:3, :3] = cv2.Rodrigues(gain * rotvec)[0]
+    out[:3, 3] = gain * np.asarray(A.t, np.float64)
+    return out
 
 
 class OraclePredictor:
@@ -259,7 +298,8 @@ class OraclePredictor:
             jitter = np.eye(4)
             jitter[:3, :3] = _small_rotation(rng, np.deg2rad(p.camera_rot_deg) * edge[j])
             jitter[:3, 3] = rng.normal(0.0, p.camera_trans_rel * median_depth * edge[j], 3)
-            E_cam[j] = jitter @ E[j]
+            absorbed = _absorbed_motion(gt[j], gt[0], T_chunk_world, p.camera_dynamic_gain) if dyn_ids else np.eye(4)
+            E_cam[j] = jitter @ E[j] @ absorbed
         T_pred = np.einsum("sij,sjk->sik", E_cam, T_chunk_cam)
         T_pred[:, :3, 3] *= sigma
         K = np.stack([g.K for g in gt]).astype(np.float64)
