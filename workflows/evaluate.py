@@ -52,12 +52,44 @@ def boundary_jump(run_dir: str | Path) -> float:
     return float(np.mean(jumps))
 
 
+TRACKING_SNIPPET = 10
+"""Frames per dense-tracking snippet (the paper's and V-DPM's 10-frame tracking EPE)."""
+
+
+def tracking_metrics(run_dir: str | Path, source: str, median_scale: bool) -> dict[str, float]:
+    """Dense tracking EPE of every chunk's reference-frame tracks P_s(t), t = s..s+9, against the log's scene
+    ground truth (``longdpm synth`` logs), pooled over pixels; see ``stages.geometry.tracking_metrics``."""
+    from stages.geometry.rest_pose import points_at_time
+    from stages.geometry.tracking_metrics import TrackingError, chunk_tracking_error
+    from stages.io.ground_truth import read_gt_frames
+    from stages.io.pointmaps import read_pointmaps
+
+    store = RunStore(run_dir)
+    chunks = read_table(store.output("chunk", "video", "chunks.parquet"), "chunks")
+    times = column(read_table(store.output("chunk", "video", "frames.parquet"), "frames"), "log_time_ns")
+    total = TrackingError(0.0, 0, 0.0, 0, 0.0, 0.0)
+    for k, (s, e) in enumerate(zip(column(chunks, "start_frame"), column(chunks, "end_frame"))):
+        targets = list(range(int(s), min(int(e), int(s) + TRACKING_SNIPPET - 1) + 1))
+        maps = read_pointmaps(store.output("predict", f"chunk-{k:05d}", "pointmaps.mcap"), {(int(s), t) for t in targets})
+        gt = read_gt_frames(source, int(times[targets[0]]), int(times[targets[-1]]))
+        if len(gt) != len(targets) or len(maps) != len(targets):
+            raise InputError(f"{run_dir}: chunk {k} has {len(maps)} reference tracks and {len(gt)} ground-truth "
+                             f"frames for {len(targets)} targets; rerun predict")
+        T_cam_world = np.linalg.inv(gt[0].T_world_cam)
+        gt_tracks = np.stack([points_at_time(gt[0].rest_xyz, gt[0].object_id, g.world_from_rest)
+                              @ T_cam_world[:3, :3].T + T_cam_world[:3, 3] for g in gt])
+        pred_tracks = np.stack([maps[(int(s), t)][0] for t in targets])
+        dynamic = np.isin(gt[0].object_id, sorted(gt[0].dynamic_ids))
+        total = total + chunk_tracking_error(pred_tracks, gt_tracks, dynamic, gt[0].depth_m, median_scale)
+    return total.metrics()
+
+
 def evaluate_run(run_dir: str | Path, align: str = "sim3") -> dict:
     """Metrics of a run against its log's /gt/ poses; writes eval/metrics.json and eval/trajectory.png
     (eval/metrics_se3.json and eval/trajectory_se3.png for ``align="se3"``)."""
     from stages.eval.plot import plot_trajectory_topdown
     from stages.geometry.trajectory_metrics import evaluate_poses
-    from stages.io.ground_truth import has_ground_truth, read_gt_poses
+    from stages.io.ground_truth import has_ground_truth, has_scene_ground_truth, read_gt_poses
 
     store = RunStore(run_dir)
     source = store.read_run_info()["source"]
@@ -74,6 +106,8 @@ def evaluate_run(run_dir: str | Path, align: str = "sim3") -> dict:
     jump = boundary_jump(run_dir)
     metrics["boundary_jump_world"] = jump
     metrics["boundary_jump"] = jump * float(ev.alignment.scale)  # in ground-truth units (metres)
+    if has_scene_ground_truth(source):  # per-pixel ground truth: dense tracking EPE too (median-scaled unless se3)
+        metrics.update(tracking_metrics(run_dir, source, median_scale=align != "se3"))
     out = store.root / "eval"
     out.mkdir(parents=True, exist_ok=True)
     suffix = "" if align == "sim3" else f"_{align}"  # the default alignment keeps the plain names
@@ -99,7 +133,9 @@ def evaluate_tum_files(gt_path: str | Path, est_path: str | Path, align: str = "
 
 def format_metrics(m: dict) -> str:
     rows = [("ATE (RMSE)", "ate"), ("RPE trans (RMSE)", "rpe_trans"), ("RPE rot (deg, RMSE)", "rpe_rot_deg"),
-            ("boundary jump", "boundary_jump"), ("matched poses", "matched"), ("alignment scale", "scale")]
+            ("boundary jump", "boundary_jump"), ("tracking EPE (10 frames)", "tracking_epe"),
+            ("  on moving pixels", "tracking_epe_dynamic"), ("  if nothing moved", "tracking_epe_no_motion"),
+            ("matched poses", "matched"), ("alignment scale", "scale")]
     lines = [f"{label:<22}{m[key]:.6g}" for label, key in rows if key in m]
     if "report" in m:
         lines.append(f"{'report':<22}{m['report']}")
