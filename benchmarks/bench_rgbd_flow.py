@@ -7,10 +7,12 @@ CPU time, the machine's load average (other processes on a 2-core machine slow e
 accuracy of the chunk's camera poses against ground truth.
 
     .venv/bin/python benchmarks/bench_rgbd_flow.py [--scene odyssey] [--width 320] [--height 240] [--runs 7]
-        [--threads 2] [--preset medium] [--blas-threads 1|N|env]
+        [--threads 2] [--preset medium] [--blas-threads 1|N|env] [--set field=value ...]
 
 ``--threads`` is OpenCV's thread count while predicting (default: all cores); ``--blas-threads N`` (default 1)
-sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS before numpy loads, as the pipeline's dask workers do.
+sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS before numpy loads, as the pipeline's dask workers do. ``--set``
+overrides ``RgbdFlowParams`` fields (YAML values), e.g. ``--set window_gaps=[]`` times the chained
+frame-to-frame odometry without the window solve.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ if __name__ == "__main__":  # must happen before numpy is imported
         os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = _n
 
 import numpy as np  # noqa: E402
+import yaml  # noqa: E402
 
 from schemas.pairs import required_pairs  # noqa: E402
 from stages.io.ground_truth import read_gt_frames  # noqa: E402
@@ -65,9 +68,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="OpenCV threads while predicting")
     ap.add_argument("--preset", default=None, choices=["ultrafast", "fast", "medium"], help="DIS preset")
     ap.add_argument("--blas-threads", default="1", help="OpenBLAS threads (set before numpy loads), or env")
+    ap.add_argument("--set", action="append", default=[], help="RgbdFlowParams field=value (repeatable)")
     args = ap.parse_args()
 
-    params = RgbdFlowParams() if args.preset is None else RgbdFlowParams(dis_preset=args.preset)
+    kw = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.set)}
+    if args.preset is not None:
+        kw["dis_preset"] = args.preset
+    params = RgbdFlowParams(**kw)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, f"{args.scene}.mcap")
         synthesize(path, args.scene, FRAMES, 1, args.width, args.height)
@@ -86,7 +93,8 @@ def main() -> None:
         rot, trans, depth = pose_errors(path, chunk, pred.T_chunk_cam)
     med = float(np.median(wall))
     print(f"rgbd-flow {args.scene} {args.width}x{args.height}, {FRAMES} frames, {len(pairs)} maps, "
-          f"preset {params.dis_preset}, {args.threads} OpenCV threads, {os.cpu_count()} cores")
+          f"preset {params.dis_preset}, {args.threads} OpenCV threads, {os.cpu_count()} cores"
+          + (f", sets {args.set}" if args.set else ""))
     print(f"  wall median {med * 1000:.0f} ms (min {min(wall) * 1000:.0f}, max {max(wall) * 1000:.0f}, "
           f"{args.runs} runs), CPU median {np.median(cpu) * 1000:.0f} ms, "
           f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}")

@@ -135,6 +135,88 @@ def test_moving_points_move_static_points_stay(scene):
         assert np.median(moved[moving]) > 5 * np.median(moved[static]), t
 
 
+@pytest.fixture(scope="module")
+def chained(scene):
+    """scene name -> the same chunk's poses by chained frame-to-frame odometry (no window solve, window_gaps=())."""
+    cache = {}
+
+    def get(name: str):
+        if name not in cache:
+            cache[name] = RgbdFlowPredictor(RgbdFlowParams(window_gaps=()), num_threads=2).predict(
+                scene(name)[0], PAIRS).T_chunk_cam
+        return cache[name]
+
+    return get
+
+
+def _translation_errors(gt, T_chunk_cam: np.ndarray) -> tuple[float, float]:
+    """Max position error over the chunk (m) and the chunk-end translation's length ratio along the truth."""
+    T_gt = np.linalg.inv(gt[0].T_world_cam) @ np.stack([g.T_world_cam for g in gt])
+    err = np.linalg.norm((np.linalg.inv(T_gt) @ T_chunk_cam)[:, :3, 3], axis=1).max()
+    t_gt, t = T_gt[-1, :3, 3], T_chunk_cam[-1, :3, 3]
+    return float(err), float(t @ t_gt / (t_gt @ t_gt))
+
+
+@pytest.mark.parametrize("name", ["odyssey", "kubric"])
+def test_window_solve_removes_the_moving_objects_translation_bias(scene, chained, name):
+    # per frame pair the crowd / the kicked objects move about as far as the camera, inside the RANSAC
+    # threshold: chained frame-to-frame odometry takes them in and comes out short (0.70-0.84 of the
+    # translation here); the window solve's long-baseline static test keeps them out of its edges
+    chunk, gt, pred, state = scene(name)
+    err, gain = _translation_errors(gt, pred.T_chunk_cam)
+    err_chained, gain_chained = _translation_errors(gt, chained(name))
+    assert err < 0.5 * err_chained, (err, err_chained)
+    assert abs(gain - 1) < 0.06 and abs(gain - 1) < 0.5 * abs(gain_chained - 1), (gain, gain_chained)
+    assert len(state.window_edges) > 2 * (S - 1)  # consecutive edges plus longer ones were measured
+    assert np.array_equal(state.chained[0], np.eye(4)) and not np.allclose(state.chained, pred.T_chunk_cam)
+
+
+@pytest.mark.parametrize("name", ["odyssey", "kubric"])
+def test_static_test_rejects_moving_pixels(scene, name):
+    chunk, gt, pred, state = scene(name)
+    usable = (state.depth_ok & ~state.edge).reshape(S, -1)
+    dyn = np.stack([_dynamic(g) for g in gt]).reshape(S, -1)
+    among_usable = np.mean([dyn[j][usable[j]].mean() for j in range(S)])
+    among_static = np.mean([dyn[j][state.static_pixels[j]].mean() for j in range(S)])
+    assert among_usable > 0.2, among_usable  # the scenes are dynamic-heavy
+    assert among_static < 0.3 * among_usable, (among_static, among_usable)
+    assert min(len(x) for x in state.static_pixels) > 100
+
+
+def test_pose_graph_recovers_planted_poses():
+    from stages.predictors.rgbd_flow import _increment, _pose_graph
+
+    rng = np.random.default_rng(7)
+    n = 9
+    # ground truth chunk -> camera poses P (P[0] = identity) of a camera moving ~3 cm and ~1 deg per frame
+    P = np.tile(np.eye(4), (n, 1, 1))
+    for j in range(1, n):
+        P[j] = _increment(np.concatenate([rng.normal(0, 0.03, 3), rng.normal(0, 0.02, 3)])) @ P[j - 1]
+
+    def motion(a, b):
+        return P[b] @ np.linalg.inv(P[a])
+
+    # consecutive edges measured 20 % short in translation (information 1), gap-3 and gap-4 edges exact
+    # (information 1e4; together they reach every frame)
+    edges = []
+    for a in range(n - 1):
+        Z = motion(a, a + 1)
+        Z[:3, 3] *= 0.8
+        edges.append((a, a + 1, Z, np.eye(6)))
+    edges += [(a, a + g, motion(a, a + g), 1e4 * np.eye(6)) for g in (3, 4) for a in range(n - g)]
+    chain = np.tile(np.eye(4), (n, 1, 1))
+    for a in range(n - 1):
+        chain[a + 1] = edges[a][2] @ chain[a]
+    solved = _pose_graph(chain, edges, 5)
+    chain_err = max(np.linalg.norm((chain[j] @ np.linalg.inv(P[j]))[:3, 3]) for j in range(n))
+    err = max(np.linalg.norm((solved[j] @ np.linalg.inv(P[j]))[:3, 3]) for j in range(n))
+    assert chain_err > 0.02 and err < 0.05 * chain_err, (err, chain_err)
+    # exact edges everywhere: the solution is the planted poses from a perturbed start
+    exact = [(a, b, motion(a, b), np.eye(6)) for a, b, _, _ in edges]
+    start = np.stack([P[0]] + [_increment(rng.normal(0, 0.01, 6)) @ P[j] for j in range(1, n)])
+    assert np.allclose(_pose_graph(start, exact, 5), P, atol=1e-9)
+
+
 def test_invalid_depth_is_filled_with_low_confidence(scene):
     chunk, gt, _, _ = scene("odyssey")
     depth = chunk.depth_m.copy()
@@ -183,3 +265,8 @@ def test_every_param_is_documented():
     assert all(describe_fields(RgbdFlowParams).values())
     with pytest.raises(ValueError):
         RgbdFlowParams(min_depth_m=5.0, max_depth_m=1.0)
+    with pytest.raises(ValueError, match="contain 1"):
+        RgbdFlowParams(window_gaps=(2, 4))
+    with pytest.raises(ValueError, match="icp_iterations"):
+        RgbdFlowParams(icp_iterations=0)
+    RgbdFlowParams(icp_iterations=0, window_gaps=())

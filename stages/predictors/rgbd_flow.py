@@ -7,17 +7,38 @@ Per chunk of S frames (local index j = 0..S-1):
    (j+1 -> j). A vector is kept when the opposite flow sampled at its end point brings it back within
    ``fb_threshold_px + fb_threshold_rel |F|`` (forward-backward consistency; fails at occlusions, out-of-view
    motion and gross flow errors).
-2. Ego-motion, per consecutive pair. Consistent matches whose depth is valid at both ends (inside
-   [``min_depth_m``, ``max_depth_m``], away from depth discontinuities) are lifted to 3D in their cameras. On
-   a seeded random subsample (``ransac_samples``) a 3-point RANSAC (``ransac_iterations`` hypotheses plus the
-   previous step's motion, MSAC score, inlier residual ``ransac_threshold_rel`` x depth) picks the rigid
-   motion, re-solved by depth-weighted Kabsch (:func:`stages.geometry.sim3.umeyama_sim3`, ``with_scale=False``)
-   on its inliers. Then ``icp_iterations`` Gauss-Newton steps refine it on the RANSAC-consistent (static)
-   pixels, jointly on point-to-plane ICP against the next frame's depth (projective association) and on the
-   flow matches: flow alone is biased on aperture-limited or aliased texture (0.05-0.1 deg per frame), depth
-   geometry is not, and the flow term holds the directions the geometry leaves free (translation along a
-   corridor). Chaining the steps gives ``T_chunk_cam`` (first camera = identity) at metric scale.
-3. Tracks. For source frame i the flow is chained to every needed target t (forward for t > i, backward for
+2. Frame-to-frame ego-motion (the initialisation). Consistent matches whose depth is valid at both ends
+   (inside [``min_depth_m``, ``max_depth_m``], away from depth discontinuities) are lifted to 3D in their
+   cameras. On a seeded random subsample (``ransac_samples``) a 3-point RANSAC (``ransac_iterations``
+   hypotheses plus the previous step's motion, MSAC score, inlier residual ``ransac_threshold_rel`` x depth)
+   picks the rigid motion, re-solved by depth-weighted Kabsch (:func:`stages.geometry.sim3.umeyama_sim3`,
+   ``with_scale=False``) on its inliers; chained, the steps initialise ``T_chunk_cam`` (first camera =
+   identity). With ``window_gaps=()`` (no window solve) each pair is instead refined in place on its
+   RANSAC-consistent pixels (``icp_samples``; the refinement of step 3b without the photometric term) and the
+   chain is the result.
+3. Window solve: the chunk is seen whole, so the motion is measured over several baselines and solved jointly.
+   Per frame pair a moving object moves about as far as the camera does (~1 % of its depth for the odyssey
+   crowd), inside the inlier threshold, so the per-pair RANSAC takes it in; a crowd moving with the camera
+   shortens the estimated translation (~20-25 % on odyssey at 160 x 120).
+
+   a. Static test. ``window_samples`` usable pixels of every frame are tracked (sparse, as in step 4) up to
+      ``static_baseline`` frames (forward, or backward near the chunk end; the longest baseline that keeps
+      ``static_min_tracked`` of them), where a moving object has drifted ~ baseline x its per-frame motion
+      off the rigid motion. RANSAC as in step 2 (prior: the chained motion) on that baseline marks the samples
+      within its inlier threshold static.
+   b. Edges (a, a + g) for every g in ``window_gaps`` (consecutive ones first: chained, they initialise the
+      longer ones) on the static samples of a tracked to a + g that the initial motion explains within the
+      inlier threshold. ``icp_iterations`` Gauss-Newton steps refine the motion jointly on point-to-plane ICP
+      against frame a + g's depth (projective association), on the track matches (flow term) and on a
+      photometric term (``photo_sigma``, images blurred by ``photo_blur_px``), and give its 6 x 6
+      information. The geometry is immune to flow bias but leaves directions free (translation along a
+      corridor or a wall); the flow term holds them, but DIS shrinks sub-pixel flows by 10-20 %; the
+      photometric term is not biased that way.
+   c. Pose graph. ``window_iterations`` Gauss-Newton steps minimise sum e^T I e over the edges (e: the 6-dof
+      residual of the edge's motion, I its information; first camera held), from the chained consecutive
+      edges. A consecutive pair without an edge keeps its chained motion at unit (negligible) information.
+      The result is ``T_chunk_cam`` at metric scale.
+4. Tracks. For source frame i the flow is chained to every needed target t (forward for t > i, backward for
    t < i) by bilinear sampling of the flow fields at the tracked positions (``cv2.remap``). A track stays valid
    while every step passes the forward-backward test, stays inside the image and does not jump surfaces (the
    depth at its new position within ``track_jump_rel`` of its previous point's depth in the new camera).
@@ -27,12 +48,12 @@ Per chunk of S frames (local index j = 0..S-1):
    ``min_depth_m``) is filled with the nearest valid depth of the frame (its median when none is valid) at
    confidence near 1; depth beyond ``max_depth_m`` (e.g. sky in a rendered log) is clamped to it, same
    confidence.
-4. Dynamic pixels. Each source frame's pixels are tracked ``dynamic_baseline`` frames ahead (behind at the end
+5. Dynamic pixels. Each source frame's pixels are tracked ``dynamic_baseline`` frames ahead (behind at the end
    of the chunk; one frame where the longer track is lost). The residual is the relative 3D distance between
    the tracked point and the static prediction (the source's own point seen from the target camera), with its
    along-ray part measured point-to-plane so that sub-pixel drift on slanted surfaces is not motion; above
    ``dynamic_threshold_rel`` x depth a pixel is flagged dynamic.
-5. Confidence C = 1 + exp(x) with x = ``conf_base`` minus penalties: per unit of accumulated
+6. Confidence C = 1 + exp(x) with x = ``conf_base`` minus penalties: per unit of accumulated
    forward-backward error (``conf_fb_scale``), per frame of track length (``conf_track_scale``), per
    ``dynamic_threshold_rel`` of residual (``conf_residual_scale``, capped), for dynamic flags
    (``conf_dynamic_penalty``) and depth discontinuities (``conf_edge_penalty``); lost tracks get
@@ -40,8 +61,11 @@ Per chunk of S frames (local index j = 0..S-1):
 
 Deterministic: the RANSAC subsamples and hypotheses come from ``seed`` and the chunk index, and results do not
 depend on the OpenCV thread count. :meth:`RgbdFlowPredictor.analyse` also returns the intermediate state
-(:class:`RgbdFlowState`: flows, per-step inliers, dynamic flags, residuals) for diagnostics and tests.
-Cost at 320 x 240: ~2 x 5 ms of DIS per frame pair plus ~10 ms of numpy per frame and ~2 ms per point map.
+(:class:`RgbdFlowState`: flows, per-step inliers, the chained initialisation, the window solve's edges, dynamic
+flags, residuals) for diagnostics and tests; ``benchmarks/rgbd_diagnose.py`` compares the motion with a log's
+ground truth step by step.
+Cost at 320 x 240 on 2 cores: ~2 x 5 ms of DIS per frame pair, ~5 ms of numpy per frame for the frame-to-frame
+RANSAC and ~12 ms for the window solve, ~2 ms per point map.
 """
 
 from __future__ import annotations
@@ -82,7 +106,8 @@ class RgbdFlowParams(StageParams):
     edge_threshold_rel: float = Field(0.05, gt=0)
     """Relative depth jump to a 4-neighbour that marks a depth discontinuity (mixed / flying pixels)."""
     ransac_samples: int = Field(2000, ge=10)
-    """Matches subsampled per consecutive frame pair for the ego-motion RANSAC and its Kabsch re-solve."""
+    """Matches subsampled per consecutive frame pair for the ego-motion RANSAC and its Kabsch re-solve.
+    The window solve's static test runs the same RANSAC on its window_samples tracks."""
     ransac_iterations: int = Field(128, ge=1)
     """3-point rigid-motion hypotheses per consecutive frame pair."""
     ransac_threshold_rel: float = Field(0.01, gt=0)
@@ -92,9 +117,11 @@ class RgbdFlowParams(StageParams):
     refine_iterations: int = Field(3, ge=1)
     """Depth-weighted Kabsch re-solves on the RANSAC inliers (re-selecting the inliers after each)."""
     icp_iterations: int = Field(3, ge=0)
-    """Gauss-Newton iterations of the point-to-plane ICP + flow refinement per frame pair (0: flow only)."""
+    """Gauss-Newton iterations of the ICP + flow (+ photometric) refinement per window edge or frame pair.
+    0: flow only, possible only without a window solve."""
     icp_samples: int = Field(3000, ge=10)
-    """Static (RANSAC-consistent) pixels subsampled for the refinement per frame pair."""
+    """Static (RANSAC-consistent) pixels subsampled per frame pair for the refinement without a window solve.
+    Only with window_gaps=(); the window solve refines its edges on window_samples pixels."""
     icp_sigma_rel: float = Field(0.002, gt=0)
     """Expected point-to-plane residual of the depth, relative to depth (sensor noise)."""
     icp_assoc_rel: float = Field(0.05, gt=0)
@@ -108,7 +135,32 @@ class RgbdFlowParams(StageParams):
     huber_k: float = Field(2.0, gt=0)
     """Huber kernel threshold of the refinement, in sigmas."""
     min_matches: int = Field(30, ge=3)
-    """Fewer valid matches (or RANSAC inliers) than this: keep the previous step's motion (or identity)."""
+    """Fewer valid matches (or RANSAC inliers) than this: keep the previous step's motion (or identity).
+    In the window solve: drop the edge (or leave the frame's samples untested)."""
+    window_gaps: tuple[int, ...] = (1, 4, 8)
+    """Frame gaps g of the window solve's pose-graph edges (a, a + g); (): chained frame-to-frame motion only.
+    Each edge is measured on static tracked pixels and refined like a consecutive pair, then all are solved
+    jointly. Must contain 1 when not empty."""
+    static_baseline: int = Field(8, ge=1)
+    """Longest baseline (frames) of the window solve's static test (RANSAC on each frame's tracked samples).
+    Tracked forward, or backward where the chunk ends sooner. Moving objects drift ~ baseline x their per-frame
+    motion away from the rigid motion, so a longer baseline separates slow movers better; tracks must survive
+    it (static_min_tracked)."""
+    static_min_tracked: float = Field(0.5, ge=0, le=1)
+    """Fraction of a frame's samples still tracked that the static test's baseline must keep (else shorter).
+    The test uses the longest baseline (up to static_baseline) at which at least this fraction is tracked with
+    valid depth (fast forward motion loses long tracks); none: the samples stay untested (only the edges' own
+    inlier test)."""
+    window_samples: int = Field(2000, ge=10)
+    """Pixels per frame sampled and tracked (sparse) for the window solve's static test and edges."""
+    window_iterations: int = Field(3, ge=1)
+    """Gauss-Newton iterations of the window solve's pose graph."""
+    photo_sigma: float = Field(2.0, ge=0)
+    """Expected photometric residual (grey levels of the blurred images) in the window edges; 0: no such term."""
+    photo_blur_px: float = Field(1.0, ge=0)
+    """Gaussian blur (sigma, px) of the grey images of the photometric term.
+    Less aliasing, and bilinear sampling of a blurred image no longer pulls sub-pixel motions towards whole
+    pixels."""
     track_jump_rel: float = Field(0.1, gt=0)
     """A track dies when the depth at its new position differs from its previous point's depth in the new
     camera by more than this (relative; occlusion boundaries). Must exceed a moving object's per-frame motion."""
@@ -136,9 +188,13 @@ class RgbdFlowParams(StageParams):
     """Log-confidence of points whose depth was filled (invalid) or clamped (beyond max_depth_m): C ~ 1."""
 
     @model_validator(mode="after")
-    def _depth_range(self) -> "RgbdFlowParams":
+    def _consistent(self) -> "RgbdFlowParams":
         if not self.min_depth_m < self.max_depth_m:
             raise ValueError(f"min_depth_m ({self.min_depth_m}) must be < max_depth_m ({self.max_depth_m})")
+        if self.window_gaps and (1 not in self.window_gaps or min(self.window_gaps) < 1):
+            raise ValueError(f"window_gaps {self.window_gaps} must be positive and contain 1 (or be empty)")
+        if self.window_gaps and self.icp_iterations < 1:
+            raise ValueError("the window solve (window_gaps) needs icp_iterations >= 1 (its edges' information)")
         return self
 
 
@@ -147,6 +203,7 @@ class RgbdFlowState:
     """Per-chunk intermediate results of :meth:`RgbdFlowPredictor.analyse` (local frame indices j = 0..S-1)."""
 
     T_chunk_cam: np.ndarray                  # (S, 4, 4) camera-to-chunk, metric
+    grey: np.ndarray                         # (S, H, W) uint8 grey images
     depth: np.ndarray                        # (S, H, W) float32 depth used for lifting (filled / clamped)
     depth_ok: np.ndarray                     # (S, H, W) bool: measured depth inside [min_depth_m, max_depth_m]
     edge: np.ndarray                         # (S, H, W) bool: depth discontinuity
@@ -159,11 +216,28 @@ class RgbdFlowState:
     dynamic: np.ndarray | None = None        # (S, H, W) bool: dynamic flag per source frame
     residual: np.ndarray | None = None       # (S, H, W) float32 relative 3D residual (0 where unknown)
     residual_known: np.ndarray | None = None  # (S, H, W) bool: where a residual could be measured
+    chained: np.ndarray | None = None        # (S, 4, 4) the frame-to-frame chain before the window solve
+    static_pixels: list[np.ndarray] = field(default_factory=list)  # S (m,) flat indices of the window solve's
+    #                                                                 samples that passed its static test
+    window_edges: list[tuple[int, int]] = field(default_factory=list)  # measured window-solve edges (a, b)
+
+
+@dataclass
+class _WindowFrame:
+    """One source frame a of the window solve: n sampled pixels and their sparse tracks to every target b."""
+
+    a: int
+    idx: np.ndarray                          # (n,) flat pixel indices of the samples
+    grey: np.ndarray | None                  # (n,) float64 blurred grey values (photometric term; None: off)
+    X: np.ndarray                            # (n, 3) camera-a points of the samples
+    ends: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]  # b -> track end x, y (n,) px, ok (n,) bool
+    static: np.ndarray                       # (n,) bool: passed the static test (all True where untested)
 
 
 class _Track:
-    """Dense track of every pixel of one source frame: positions, validity, accumulated fb error (in units of
-    the forward-backward threshold) and the measured depth at the current position (0: none)."""
+    """Track of a set of pixels of one source frame (dense: (H, W) grids; sparse: (1, n)): positions,
+    validity, accumulated fb error (in units of the forward-backward threshold) and the measured depth at the
+    current position (0: none)."""
 
     __slots__ = ("x", "y", "ok", "err", "z")
 
@@ -271,6 +345,104 @@ def _batched_kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return R, t
 
 
+def _probe_depth(st: RgbdFlowState) -> np.ndarray:
+    """(S, H, W) float32 measured depth, 0 where invalid (what a track's end samples)."""
+    return np.where(st.depth_ok, st.depth, 0.0).astype(np.float32)
+
+
+def _within(T: np.ndarray, X: np.ndarray, Y: np.ndarray, rel: float) -> np.ndarray:
+    """(n,) bool: |T X - Y| < rel x depth of X, for matches X, Y (n, 3)."""
+    r = X @ T[:3, :3].T + T[:3, 3] - Y
+    return (r * r).sum(axis=1) < (rel * X[:, 2]) ** 2
+
+
+def _adjoint(M: np.ndarray) -> np.ndarray:
+    """6 x 6 adjoint of the rigid M (4, 4) for (v, w) steps: M D(xi) M^-1 = D(Ad xi) to first order."""
+    R, t = M[:3, :3], M[:3, 3]
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = Ad[3:, 3:] = R
+    Ad[:3, 3:] = _skew_sum(t[None]) @ R
+    return Ad
+
+
+def _pose_graph(P: np.ndarray, edges: list[tuple[int, int, np.ndarray, np.ndarray]], iterations: int
+                ) -> np.ndarray:
+    """Gauss-Newton on sum over edges of e^T info e, for poses P (S, 4, 4) chunk -> camera (P[0] held).
+
+    An edge (a, b, Z, info) measured the motion Z (4, 4) camera a -> camera b with information info (6, 6) for
+    a left perturbation (v, w) of Z; its residual e (6,) = (t, rotation vector) of P[b] P[a]^-1 Z^-1. Each
+    pose is updated as P[j] <- D(d_j) P[j], and to first order e = e0 + d_b - Ad(P[b] P[a]^-1) d_a.
+    """
+    S = P.shape[0]
+    P = P.copy()
+    for _ in range(iterations):
+        A = np.zeros((6 * S, 6 * S))
+        g = np.zeros(6 * S)
+        for a, b, Z, info in edges:
+            M = P[b] @ np.linalg.inv(P[a])
+            E = M @ np.linalg.inv(Z)
+            e = np.concatenate([E[:3, 3], cv2.Rodrigues(E[:3, :3])[0].ravel()])
+            Ja = -_adjoint(M)
+            IJ = info @ Ja
+            sa, sb = slice(6 * a, 6 * a + 6), slice(6 * b, 6 * b + 6)
+            A[sb, sb] += info
+            A[sb, sa] += IJ
+            A[sa, sb] += IJ.T
+            A[sa, sa] += Ja.T @ IJ
+            g[sb] += info @ e
+            g[sa] += IJ.T @ e
+        try:
+            d = np.linalg.solve(A[6:, 6:], -g[6:])
+        except np.linalg.LinAlgError:
+            break
+        if not np.all(np.isfinite(d)):
+            break
+        for j in range(1, S):
+            P[j] = _increment(d[6 * (j - 1):6 * j]) @ P[j]
+    return P
+
+
+def _photometric(Xp: np.ndarray, u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray, Ia: np.ndarray,
+                 packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Photometric residuals I_b(u, v) - I_a (m,) and their Jacobians (m, 6) wrt (v, w), for the points Xp
+    (n, 3) projecting to (u, v) (n,) at depth z in frame b that land inside the image (m of them)."""
+    H, W = packed.shape[:2]
+    ins = (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1) & (Xp[:, 2] > 1e-6)
+    if not ins.any():
+        return np.zeros((0, 6)), np.zeros(0)
+    s = cv2.remap(packed, u[ins].astype(np.float32)[None], v[ins].astype(np.float32)[None], cv2.INTER_LINEAR)[0]
+    gu, gv = s[:, 1].astype(np.float64) * K[0, 0], s[:, 2].astype(np.float64) * K[1, 1]
+    X, iz = Xp[ins], 1.0 / z[ins]
+    dX = np.stack([gu * iz, gv * iz, -(gu * X[:, 0] + gv * X[:, 1]) * iz * iz], 1)  # d r / d X'
+    return np.hstack([dX, _cross(X, dX)]), s[:, 0] - Ia[ins]
+
+
+def _packed_grey(grey: np.ndarray, blur_px: float) -> np.ndarray:
+    """(H, W, 3) float32 [grey, d/dx, d/dy] (3x3 Sobel, per pixel) of a uint8 grey image blurred by a Gaussian of
+    blur_px (0: none), for bilinear sampling."""
+    g = grey.astype(np.float32)
+    if blur_px > 0:
+        g = cv2.GaussianBlur(g, (0, 0), blur_px)
+    return cv2.merge([g, cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8])
+
+
+def _increment(xi: np.ndarray) -> np.ndarray:
+    """The 4x4 rigid transform X -> R(w) X + v of a (6,) step xi = (v, w) (rotation vector w)."""
+    D = np.eye(4)
+    D[:3, :3] = cv2.Rodrigues(xi[3:].reshape(3, 1))[0]
+    D[:3, 3] = xi[:3]
+    return D
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (n, 3) arrays (np.cross's axis handling costs more than the products)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def _skew_sum(Xw: np.ndarray) -> np.ndarray:
     """sum_n [x_n]_x for the rows of Xw (the cross-product matrix is linear in x)."""
     x, y, z = Xw.sum(axis=0)
@@ -346,17 +518,17 @@ class RgbdFlowPredictor:
             edge[j] = _edges(depth[j], p.edge_threshold_rel)
             cams[j] = _lift(depth[j], gx, gy, np.linalg.inv(K[j]))
             normals[j] = _normals(cams[j], depth_ok[j] & ~edge[j], p.normal_step_px)
-        return RgbdFlowState(T_chunk_cam=np.tile(np.eye(4), (S, 1, 1)), depth=depth, depth_ok=depth_ok, edge=edge,
-                             cams=cams, normals=normals, matches=np.zeros(max(S - 1, 0), int),
+        grey = np.stack([cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in rgb])
+        return RgbdFlowState(T_chunk_cam=np.tile(np.eye(4), (S, 1, 1)), grey=grey, depth=depth, depth_ok=depth_ok,
+                             edge=edge, cams=cams, normals=normals, matches=np.zeros(max(S - 1, 0), int),
                              inliers=np.zeros(max(S - 1, 0), int))
 
-    def _flows(self, rgb: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """The forward and backward [dx, dy, fb error] maps of every consecutive pair, in order."""
-        S, H, W = rgb.shape[:3]
+    def _flows(self, grey: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """The forward and backward [dx, dy, fb error] maps of every consecutive pair of grey (S, H, W), in order."""
+        S, H, W = grey.shape
         if S < 2:
             return
         gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-        grey = [cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in rgb]
         dis = cv2.DISOpticalFlow_create(_PRESETS[self.p.dis_preset])
         for j in range(S - 1):
             F = dis.calc(grey[j], grey[j + 1], None)
@@ -382,7 +554,8 @@ class RgbdFlowPredictor:
 
     def _ego_motion(self, st: RgbdFlowState, chunk: ChunkInput,
                     flows: Iterator[tuple[np.ndarray, np.ndarray]]) -> None:
-        """Camera motion of every consecutive pair (collecting its flows into ``st``), chained into poses."""
+        """Camera motion of every consecutive pair (collecting its flows into ``st``), chained into poses, then
+        the window solve (when ``window_gaps``)."""
         p = self.p
         S, H, W = st.depth.shape
         K = np.asarray(chunk.K, np.float64)
@@ -410,24 +583,136 @@ class RgbdFlowPredictor:
                 Y = self._flow_targets(st.depth[j + 1], x1[sub], y1[sub], K[j + 1])
                 T_rel, inl = self._ransac(X, Y, X[:, 2], rng, prev_T)
                 st.inliers[j] = int(inl.sum())
-                if T_rel is not None and p.icp_iterations > 0:
-                    # geometric refinement on pixels whose flow agrees with the RANSAC motion (static);
-                    # random order, so the first icp_samples of them cover the image
+                if T_rel is not None and p.icp_iterations > 0 and not p.window_gaps:
+                    # without a window solve (whose edges refine), refine here on pixels whose flow agrees with
+                    # the RANSAC motion (static); random order, so the first icp_samples of them cover the image
                     pool = rng.permutation(idx) if idx.size <= 2 * p.icp_samples else \
                         rng.choice(idx, 2 * p.icp_samples, replace=False)
                     Xa = flat[j][:, pool].T.astype(np.float64)
                     Ya = self._flow_targets(st.depth[j + 1], x1[pool], y1[pool], K[j + 1])
-                    r = Xa @ T_rel[:3, :3].T + T_rel[:3, 3] - Ya
-                    static = (r * r).sum(axis=1) < (p.ransac_threshold_rel * Xa[:, 2]) ** 2
-                    pick = np.flatnonzero(static)[:p.icp_samples]
+                    pick = np.flatnonzero(_within(T_rel, Xa, Ya, p.ransac_threshold_rel))[:p.icp_samples]
                     if pick.size >= p.min_matches:
                         mag = np.hypot(fm[..., 0], fm[..., 1]).ravel()[pool[pick]]
                         T_rel = self._refine(T_rel, Xa[pick], Ya[pick], mag, st.cams[j + 1], st.normals[j + 1],
-                                             K[j + 1])
+                                             K[j + 1])[0]
             if T_rel is None:
                 T_rel = prev_T  # constant-velocity fall-back (identity at the first step)
             prev_T = T_rel
             st.T_chunk_cam[j + 1] = st.T_chunk_cam[j] @ np.linalg.inv(T_rel)
+        st.chained = st.T_chunk_cam.copy()
+        if p.window_gaps and S > 1:
+            self._window_solve(st, K, rng)
+
+    # ------------------------------------------------------------------ window solve
+
+    def _window_solve(self, st: RgbdFlowState, K: np.ndarray, rng: np.random.Generator) -> None:
+        """Replace the chained poses by the chunk's pose-graph solution (module docstring, step 3)."""
+        p = self.p
+        S = st.depth.shape[0]
+        P0 = np.linalg.inv(st.T_chunk_cam)  # (S, 4, 4) chunk -> camera, the chained initialisation
+        zprobe = _probe_depth(st)
+        packed = [_packed_grey(g, p.photo_blur_px) for g in st.grey] if p.photo_sigma > 0 else None
+        frames = [self._window_frame(st, K, P0, zprobe, packed, a, rng) for a in range(S)]
+        st.static_pixels = [f.idx[f.static] for f in frames]
+        # consecutive edges first: chained, they initialise (and select the static pixels of) the longer ones
+        edges = {(a, a + 1): self._edge(st, K, P0, frames[a], a + 1, packed) for a in range(S - 1)}
+        P = P0.copy()
+        for a in range(S - 1):
+            e = edges[(a, a + 1)]
+            P[a + 1] = (e[0] if e is not None else P0[a + 1] @ np.linalg.inv(P0[a])) @ P[a]
+        for g in sorted(set(p.window_gaps) - {1}):
+            edges.update({(a, a + g): self._edge(st, K, P, frames[a], a + g, packed) for a in range(S - g)})
+        graph = [(a, b, *e) for (a, b), e in edges.items() if e is not None]
+        st.window_edges = [(a, b) for a, b, *_ in graph]
+        # unit information (negligible next to a measured edge's): holds the chained motion where nothing
+        # measured a consecutive pair, so that the graph stays connected
+        graph += [(a, a + 1, P0[a + 1] @ np.linalg.inv(P0[a]), np.eye(6)) for a in range(S - 1)
+                  if edges[(a, a + 1)] is None]
+        st.T_chunk_cam = np.linalg.inv(_pose_graph(P, graph, p.window_iterations))
+
+    def _window_frame(self, st: RgbdFlowState, K: np.ndarray, P: np.ndarray, zprobe: np.ndarray,
+                      packed: list[np.ndarray] | None, a: int, rng: np.random.Generator) -> _WindowFrame:
+        """Sample ``window_samples`` usable pixels of frame a, track them (sparse) to every edge target a + g
+        and up to static_baseline frames away (forward, or backward where the chunk ends sooner), and run the
+        static test on the longest baseline that keeps static_min_tracked of them: RANSAC on those matches
+        (prior: the chained motion P); samples within its inlier threshold are static."""
+        p = self.p
+        S, H, W = st.depth.shape
+        idx = np.flatnonzero(st.depth_ok[a] & ~st.edge[a])
+        if idx.size > p.window_samples:
+            idx = rng.choice(idx, p.window_samples, replace=False)
+        fw, bw = min(p.static_baseline, S - 1 - a), min(p.static_baseline, a)
+        d = 1 if fw >= bw else -1
+        reach = [a + d * g for g in range(1, max(fw, bw) + 1)]
+        ends = self._sparse_tracks(st, P, zprobe, np.linalg.inv(K), a, idx,
+                                   ({a + g for g in p.window_gaps} | set(reach)) - {a})
+        # the longest baseline at which enough tracks survive (fast forward motion loses most long tracks)
+        tracked = [b for b in reach if idx.size and ends[b][2].mean() >= p.static_min_tracked]
+        b_s = tracked[-1] if tracked else a
+        X = st.cams[a].reshape(3, -1)[:, idx].T.astype(np.float64)
+        grey = None if packed is None else packed[a][..., 0].ravel()[idx].astype(np.float64)
+        fr = _WindowFrame(a=a, idx=idx, grey=grey, X=X, ends=ends, static=np.ones(idx.size, bool))
+        # untested (no baseline, too few tracks, RANSAC failed): all stay candidates for the edges' own test
+        ok = ends[b_s][2] if b_s != a else np.zeros(idx.size, bool)
+        if ok.sum() >= p.min_matches:
+            Y = self._end_points(st, K, fr, b_s)
+            T, _ = self._ransac(X[ok], Y[ok], X[ok, 2], rng, P[b_s] @ np.linalg.inv(P[a]))
+            if T is not None:
+                fr.static = ok & _within(T, X, Y, p.ransac_threshold_rel)
+        return fr
+
+    def _sparse_tracks(self, st: RgbdFlowState, P: np.ndarray, zprobe: np.ndarray, Kinv: np.ndarray, a: int,
+                       idx: np.ndarray, targets: set[int]) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Chain the flows from frame a's pixels idx (n,) to each target (as the dense tracks of step 4):
+        target b -> (x, y (n,) float32 track end, ok (n,) alive with usable depth at the end)."""
+        p = self.p
+        S, H, W = st.depth.shape
+        usable = (st.depth_ok & ~st.edge).reshape(S, -1)
+        x0 = (idx % W).astype(np.float32)[None]
+        y0 = (idx // W).astype(np.float32)[None]
+        out = {}
+        for d in (1, -1):
+            dest = sorted((b for b in targets if (b - a) * d > 0 and 0 <= b < S), key=lambda b: abs(b - a))
+            if not dest:
+                continue
+            tr = _Track(x0, y0, zprobe[a].reshape(1, -1)[:, idx])
+            j = a
+            for b in dest:
+                while j != b:
+                    fmap = st.fwd[j] if d > 0 else st.bwd[j - 1]
+                    tr.step(fmap, zprobe[j + d], P[j + d] @ np.linalg.inv(P[j]), Kinv[j], p.track_jump_rel)
+                    j += d
+                x, y = tr.x[0].copy(), tr.y[0].copy()
+                xi = np.clip(np.rint(x), 0, W - 1).astype(np.intp)
+                yi = np.clip(np.rint(y), 0, H - 1).astype(np.intp)
+                out[b] = (x, y, tr.ok[0] & usable[b][yi * W + xi])
+        return out
+
+    def _end_points(self, st: RgbdFlowState, K: np.ndarray, fr: _WindowFrame, b: int) -> np.ndarray:
+        """(n, 3) camera-b points at the ends of frame fr.a's sample tracks to b (0 where not ok)."""
+        x, y, ok = fr.ends[b]
+        Y = np.zeros((x.size, 3))
+        Y[ok] = self._flow_targets(st.depth[b], x[ok], y[ok], K[b])
+        return Y
+
+    def _edge(self, st: RgbdFlowState, K: np.ndarray, P: np.ndarray, fr: _WindowFrame, b: int,
+              packed: list[np.ndarray] | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """Motion camera fr.a -> camera b (4, 4) and its information (6, 6), refined from the chain P on the
+        static samples tracked to b that the chained motion explains within the RANSAC threshold (None: too
+        few); with the photometric term against frame b's ``packed`` grey image when given."""
+        p = self.p
+        a = fr.a
+        x, y, ok = fr.ends[b]
+        Y = self._end_points(st, K, fr, b)
+        T0 = P[b] @ np.linalg.inv(P[a])
+        sel = ok & fr.static & _within(T0, fr.X, Y, p.ransac_threshold_rel)
+        if sel.sum() < p.min_matches:
+            return None
+        W = st.depth.shape[2]
+        mag = np.hypot(x[sel] - fr.idx[sel] % W, y[sel] - fr.idx[sel] // W)  # track length, px
+        photo = None if packed is None else (fr.grey[sel], packed[b])
+        Z, info = self._refine(T0, fr.X[sel], Y[sel], mag, st.cams[b], st.normals[b], K[b], photo)
+        return None if info is None else (Z, info)
 
     @staticmethod
     def _flow_targets(depth1: np.ndarray, x: np.ndarray, y: np.ndarray, K1: np.ndarray) -> np.ndarray:
@@ -459,10 +744,14 @@ class RgbdFlowPredictor:
         m = min(n, p.ransac_score_points)
         sc = rng.choice(n, m, replace=False) if m < n else np.arange(n)
         Xs, Ys = X[sc].astype(np.float32), Y[sc].astype(np.float32)
-        res = np.matmul(Xs[None], R.transpose(0, 2, 1).astype(np.float32))
-        res += (t[:, None, :] - Ys[None]).astype(np.float32)
-        r2 = (res * res).sum(axis=2)
-        score = np.minimum(r2 / thr2[None, sc].astype(np.float32), 1.0).sum(axis=1)
+        Rf, tf = R.astype(np.float32), t.astype(np.float32)
+        r2 = np.zeros((m, len(R)), np.float32)  # (m, M+1), one coordinate at a time (contiguous, ~10x faster)
+        for k in range(3):
+            c = Xs @ Rf[:, k, :].T
+            c += tf[None, :, k]
+            c -= Ys[:, k:k + 1]
+            r2 += c * c
+        score = np.minimum(r2 / thr2[sc, None].astype(np.float32), 1.0).sum(axis=0)
         best = int(np.argmin(score))
         Rb, tb = R[best], t[best]
         r = X @ Rb.T + tb - Y
@@ -486,13 +775,23 @@ class RgbdFlowPredictor:
         return T, inl
 
     def _refine(self, T: np.ndarray, X: np.ndarray, Y: np.ndarray, mag: np.ndarray, cam1: np.ndarray,
-                normals1: np.ndarray, K1: np.ndarray) -> np.ndarray:
-        """Gauss-Newton on point-to-plane ICP (projective association into frame j+1) + flow matches X -> Y.
+                normals1: np.ndarray, K1: np.ndarray, photo: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Gauss-Newton on point-to-plane ICP (projective association into frame b) + flow matches X -> Y.
 
-        Residuals are normalised by ``icp_sigma_rel`` x depth (geometry) and by the expected flow error
-        ``flow_sigma_px + flow_sigma_rel |flow|`` (``mag``) at that depth (flow), with a Huber kernel at
-        ``huber_k`` sigmas. The flow term holds directions the geometry leaves free (e.g. translation along a
-        corridor); the geometric term is immune to flow bias (aperture problem, aliased textures).
+        X, Y (n, 3): camera-a points and their flow / track targets in camera b; mag (n,): flow magnitude (px);
+        cam1, normals1 (3, H, W): frame b's points and normals. Residuals are normalised by ``icp_sigma_rel`` x
+        depth (geometry) and by the expected flow error ``flow_sigma_px + flow_sigma_rel |flow|`` (``mag``) at
+        that depth (flow), with a Huber kernel at ``huber_k`` sigmas. The flow term holds directions the
+        geometry leaves free (e.g. translation along a corridor); the geometric term is immune to flow bias
+        (aperture problem, aliased textures; DIS also under-estimates sub-pixel flow by 10-20 %).
+
+        ``photo`` = (I_a (n,) grey values of the points' pixels in frame a, frame b's packed (H, W, 3) float32
+        [grey, d/dx, d/dy]) adds the photometric term I_b(project(T X)) - I_a at ``photo_sigma`` grey levels:
+        unbiased where the flow is not, it needs the motion within ~1 px.
+
+        Returns the refined T (4, 4) and the 6 x 6 Gauss-Newton information of the last iteration for a left
+        perturbation (v, w) of T (X' = R(w) T X + v), or None when no solve succeeded.
         """
         p = self.p
         H, W = cam1.shape[1:]
@@ -501,6 +800,7 @@ class RgbdFlowPredictor:
         C1 = cam1.reshape(3, -1)
         N1 = normals1.reshape(3, -1)
         T = T.copy()
+        info = None
         for _ in range(p.icp_iterations):
             R, t = T[:3, :3], T[:3, 3]
             Xp = X @ R.T + t
@@ -520,7 +820,7 @@ class RgbdFlowPredictor:
             ok &= np.abs(rg) < p.icp_assoc_rel * zp
             if ok.sum() >= 6:
                 sig_g = p.icp_sigma_rel * zp[ok]
-                Jg = np.hstack([n[ok], np.cross(Xp[ok], n[ok])])           # d r / d (v, w), X' += v + w x X'
+                Jg = np.hstack([n[ok], _cross(Xp[ok], n[ok])])              # d r / d (v, w), X' += v + w x X'
                 e = rg[ok] / sig_g
                 w = np.minimum(1.0, p.huber_k / np.maximum(np.abs(e), 1e-12)) / sig_g ** 2
                 A += Jg.T @ (Jg * w[:, None])
@@ -536,27 +836,31 @@ class RgbdFlowPredictor:
             A[3:, :3] += C
             A[3:, 3:] += (Xw * Xp).sum() * np.eye(3) - Xp.T @ Xw             # sum w [X']x^T [X']x
             b[:3] += (wf[:, None] * rf).sum(axis=0)
-            b[3:] += np.cross(Xp, rf * wf[:, None]).sum(axis=0)
+            b[3:] += _cross(Xp, rf * wf[:, None]).sum(axis=0)
+            if photo is not None:
+                Jp, rp = _photometric(Xp, u, v, zp, K1, *photo)
+                e = rp / p.photo_sigma
+                w = np.minimum(1.0, p.huber_k / np.maximum(np.abs(e), 1e-12)) / p.photo_sigma ** 2
+                A += Jp.T @ (Jp * w[:, None])
+                b += Jp.T @ (w * rp)
             try:
                 xi = -np.linalg.solve(A, b)
             except np.linalg.LinAlgError:
                 break
             if not np.all(np.isfinite(xi)):
                 break
-            dT = np.eye(4)
-            dT[:3, :3] = cv2.Rodrigues(xi[3:].reshape(3, 1))[0]
-            dT[:3, 3] = xi[:3]
-            T = dT @ T
+            T = _increment(xi) @ T
+            info = A
             if np.linalg.norm(xi[3:]) < 1e-7 and np.linalg.norm(xi[:3]) < 1e-7 * max(float(np.median(X[:, 2])), 1.0):
                 break
-        return T
+        return T, info
 
     # ------------------------------------------------------------------ tracks and point maps
 
     def _predict(self, chunk: ChunkInput, pairs: list[tuple[int, int]]) -> tuple[ChunkPrediction, RgbdFlowState]:
         p = self.p
         st = self._prepare(chunk)
-        self._ego_motion(st, chunk, self._flows(chunk.rgb))
+        self._ego_motion(st, chunk, self._flows(st.grey))
         S, H, W = st.depth.shape
         pos = {int(f): j for j, f in enumerate(chunk.frames)}
         local = []
@@ -581,9 +885,9 @@ class RgbdFlowPredictor:
 
         # what a track's end samples, packed for one nearest-neighbour remap per evaluation:
         # [signed depth (0: invalid, < 0: on a depth edge), normal x, y, z]
-        probe, zprobe = [], []
+        zprobe = _probe_depth(st)
+        probe = []
         for j in range(S):
-            zprobe.append(np.where(st.depth_ok[j], st.depth[j], 0.0).astype(np.float32))
             zs = np.where(st.edge[j], -zprobe[j], zprobe[j])
             probe.append(cv2.merge([zs.astype(np.float32), st.normals[j][0], st.normals[j][1], st.normals[j][2]]))
 
