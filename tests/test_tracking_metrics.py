@@ -64,3 +64,12 @@ def test_error_free_oracle_run_tracks_exactly(tiny_logs, tmp_path, capsys):
     m = json.loads(capsys.readouterr().out)
     assert m["tracking_epe"] < 1e-4 and m["tracking_epe_dynamic"] < 1e-4
     assert m["tracking_epe_no_motion_dynamic"] > 100 * max(m["tracking_epe_dynamic"], 1e-6)
+
+
+def test_far_pixels_are_not_scored():
+    gt, dynamic, depth = planted_tracks()
+    depth[0, 0] = 100.0 * np.median(depth)  # sky: a sensor clamps it, the metric leaves it out
+    pred = gt.copy()
+    pred[:, 0, 0] += 50.0
+    e = chunk_tracking_error(pred, gt, dynamic, depth, median_scale=False)
+    assert e.n_all == T * (H * W - 1) and e.sum_all == 0.0

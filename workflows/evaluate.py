@@ -58,7 +58,8 @@ TRACKING_SNIPPET = 10
 
 def tracking_metrics(run_dir: str | Path, source: str, median_scale: bool) -> dict[str, float]:
     """Dense tracking EPE of every chunk's reference-frame tracks P_s(t), t = s..s+9, against the log's scene
-    ground truth (``longdpm synth`` logs), pooled over pixels; see ``stages.geometry.tracking_metrics``."""
+    ground truth (``longdpm synth`` logs), pooled over pixels; see ``stages.geometry.tracking_metrics``. Chunks
+    shorter than a snippet are skipped (their tracks are shorter, not comparable); none left: no metrics."""
     from stages.geometry.rest_pose import points_at_time
     from stages.geometry.tracking_metrics import TrackingError, chunk_tracking_error
     from stages.io.ground_truth import read_gt_frames
@@ -69,7 +70,9 @@ def tracking_metrics(run_dir: str | Path, source: str, median_scale: bool) -> di
     times = column(read_table(store.output("chunk", "video", "frames.parquet"), "frames"), "log_time_ns")
     total = TrackingError(0.0, 0, 0.0, 0, 0.0, 0.0)
     for k, (s, e) in enumerate(zip(column(chunks, "start_frame"), column(chunks, "end_frame"))):
-        targets = list(range(int(s), min(int(e), int(s) + TRACKING_SNIPPET - 1) + 1))
+        if int(e) - int(s) + 1 < TRACKING_SNIPPET:
+            continue
+        targets = list(range(int(s), int(s) + TRACKING_SNIPPET))
         maps = read_pointmaps(store.output("predict", f"chunk-{k:05d}", "pointmaps.mcap"), {(int(s), t) for t in targets})
         gt = read_gt_frames(source, int(times[targets[0]]), int(times[targets[-1]]))
         if len(gt) != len(targets) or len(maps) != len(targets):
@@ -81,7 +84,7 @@ def tracking_metrics(run_dir: str | Path, source: str, median_scale: bool) -> di
         pred_tracks = np.stack([maps[(int(s), t)][0] for t in targets])
         dynamic = np.isin(gt[0].object_id, sorted(gt[0].dynamic_ids))
         total = total + chunk_tracking_error(pred_tracks, gt_tracks, dynamic, gt[0].depth_m, median_scale)
-    return total.metrics()
+    return total.metrics() if total.n_all else {}
 
 
 def evaluate_run(run_dir: str | Path, align: str = "sim3") -> dict:

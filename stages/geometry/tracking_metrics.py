@@ -4,7 +4,8 @@ For a chunk with reference frame s, the prediction P_s(t) places every pixel of 
 frame (frame s's camera). The ground truth is the same physical point at time t in the true camera-s frame.
 V-DPM-style predictors live at an arbitrary per-chunk scale, so the estimate is scaled by the ratio of median
 depths of P_s(s) and the ground truth (median scaling, as the DPM protocol normalises scale); a metric
-predictor (RGB-D) is evaluated without it.
+predictor (RGB-D) is evaluated without it. Pixels of frame s farther than ``FAR_DEPTH_REL`` x its median true
+depth (sky, horizon) are left out, as LiDAR-based benchmarks leave them out: a depth sensor clamps them.
 """
 
 from __future__ import annotations
@@ -12,6 +13,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+
+FAR_DEPTH_REL = 4.0
+"""Pixels beyond this multiple of the reference frame's median true depth are not scored."""
 
 
 @dataclass(frozen=True)
@@ -60,7 +65,8 @@ def chunk_tracking_error(pred_tracks: np.ndarray, gt_tracks: np.ndarray, dynamic
         z = pred[0, ..., 2]
         ok = np.isfinite(z) & (z > 0) & np.isfinite(gt_depth) & (gt_depth > 0)
         pred = pred * (np.median(gt_depth[ok]) / np.median(z[ok]) if ok.any() else 1.0)
-    valid = np.isfinite(gt_tracks).all(axis=-1) & np.isfinite(pred).all(axis=-1)        # (T, H, W)
+    near = np.isfinite(gt_depth) & (gt_depth > 0) & (gt_depth <= FAR_DEPTH_REL * np.median(gt_depth))
+    valid = np.isfinite(gt_tracks).all(axis=-1) & np.isfinite(pred).all(axis=-1) & near[None]   # (T, H, W)
     err = np.where(valid, np.linalg.norm(np.nan_to_num(pred - gt_tracks), axis=-1), 0.0)
     still = np.where(valid, np.linalg.norm(np.nan_to_num(pred[:1] - gt_tracks), axis=-1), 0.0)
     dyn = valid & dynamic[None]
