@@ -139,7 +139,7 @@ def format_metrics(m: dict) -> str:
             ("boundary jump", "boundary_jump"), ("tracking EPE (10 frames)", "tracking_epe"),
             ("  on moving pixels", "tracking_epe_dynamic"), ("  if nothing moved", "tracking_epe_no_motion"),
             ("matched poses", "matched"), ("alignment scale", "scale")]
-    lines = [f"{label:<22}{m[key]:.6g}" for label, key in rows if key in m]
+    lines = [f"{label:<26}{m[key]:.6g}" for label, key in rows if key in m]
     if "report" in m:
-        lines.append(f"{'report':<22}{m['report']}")
+        lines.append(f"{'report':<26}{m['report']}")
     return "\n".join(lines)
