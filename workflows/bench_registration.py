@@ -1,11 +1,14 @@
 """The registration benchmark: methods (a)-(e) on the three scene families, several seeds.
 
     longdpm bench registration --out DIR [--frames 300] [--seeds 0 1 2] [--width 128] [--height 96]
+        [--scenes kubric odyssey driving] [--set KEY=VALUE ...]
 
 Per family and seed: synthesise a log, run the pipeline once (predict is shared by every method), then for each
 ``register.method`` re-run (only register, associate and fuse execute) and evaluate against ground truth.
 Writes DIR/registration.md (mean ± std over seeds) and DIR/registration.png. Seeds 0-2 are the reported
-seeds; defaults were never tuned on them (use other seeds, e.g. 100+, for tuning).
+seeds; defaults were never tuned on them (use other seeds, e.g. 100+, for tuning). ``--set`` overrides apply
+to every run (sensitivity studies, e.g. ``predict.oracle.camera_dynamic_gain=0``); row (e') is (e) with
+``register.camera_centre_share=0``.
 """
 
 from __future__ import annotations
