@@ -231,6 +231,19 @@ def test_invalid_depth_is_filled_with_low_confidence(scene):
     assert np.isfinite(z).all()
 
 
+@pytest.mark.parametrize("gaps", [(), (1, 4, 8)])
+def test_a_frame_without_any_depth_is_survived_with_and_without_the_window_solve(scene, gaps):
+    """A whole-frame depth dropout: no samples to track from it; the graph keeps its chained motion there."""
+    chunk, gt, _, _ = scene("odyssey")
+    depth = chunk.depth_m.copy()
+    depth[5] = 0.0
+    dropped = dataclasses.replace(chunk, depth_m=depth)
+    pred = RgbdFlowPredictor(RgbdFlowParams(window_gaps=gaps)).predict(dropped, PAIRS)
+    validate_prediction(pred, dropped, PAIRS, "rgbd-flow")
+    assert np.isfinite(pred.T_chunk_cam).all()
+    assert np.all(pred.confidence[(FIRST + 5, FIRST + 5)] < 1.01)
+
+
 def test_missing_depth_or_intrinsics_raise_one_line_input_error(scene):
     chunk = scene("odyssey")[0]
     predictor = RgbdFlowPredictor(RgbdFlowParams())

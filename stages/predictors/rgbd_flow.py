@@ -151,8 +151,9 @@ class RgbdFlowParams(StageParams):
     The test uses the longest baseline (up to static_baseline) at which at least this fraction is tracked with
     valid depth (fast forward motion loses long tracks); none: the samples stay untested (only the edges' own
     inlier test)."""
-    window_samples: int = Field(2000, ge=10)
-    """Pixels per frame sampled and tracked (sparse) for the window solve's static test and edges."""
+    window_samples: int = Field(2000, ge=10, le=32000)
+    """Pixels per frame sampled and tracked (sparse) for the window solve's static test and edges (at most
+    32000: OpenCV's remap takes maps narrower than 32767)."""
     window_iterations: int = Field(3, ge=1)
     """Gauss-Newton iterations of the window solve's pose graph."""
     photo_sigma: float = Field(2.0, ge=0)
@@ -219,6 +220,7 @@ class RgbdFlowState:
     chained: np.ndarray | None = None        # (S, 4, 4) the frame-to-frame chain before the window solve
     static_pixels: list[np.ndarray] = field(default_factory=list)  # S (m,) flat indices of the window solve's
     #                                                                 samples that passed its static test
+    #                                                                 (all samples where it could not run)
     window_edges: list[tuple[int, int]] = field(default_factory=list)  # measured window-solve edges (a, b)
 
 
@@ -667,6 +669,9 @@ class RgbdFlowPredictor:
         target b -> (x, y (n,) float32 track end, ok (n,) alive with usable depth at the end)."""
         p = self.p
         S, H, W = st.depth.shape
+        if idx.size == 0:  # no usable depth in frame a (a dropout): nothing to track, no edges from it
+            none = np.zeros(0, np.float32)
+            return {b: (none, none, np.zeros(0, bool)) for b in targets if 0 <= b < S}
         usable = (st.depth_ok & ~st.edge).reshape(S, -1)
         x0 = (idx % W).astype(np.float32)[None]
         y0 = (idx // W).astype(np.float32)[None]
