@@ -672,7 +672,6 @@ class RgbdFlowPredictor:
         if idx.size == 0:  # no usable depth in frame a (a dropout): nothing to track, no edges from it
             none = np.zeros(0, np.float32)
             return {b: (none, none, np.zeros(0, bool)) for b in targets if 0 <= b < S}
-        usable = (st.depth_ok & ~st.edge).reshape(S, -1)
         x0 = (idx % W).astype(np.float32)[None]
         y0 = (idx // W).astype(np.float32)[None]
         out = {}
@@ -690,7 +689,8 @@ class RgbdFlowPredictor:
                 x, y = tr.x[0].copy(), tr.y[0].copy()
                 xi = np.clip(np.rint(x), 0, W - 1).astype(np.intp)
                 yi = np.clip(np.rint(y), 0, H - 1).astype(np.intp)
-                out[b] = (x, y, tr.ok[0] & usable[b][yi * W + xi])
+                usable_b = st.depth_ok[b, yi, xi] & ~st.edge[b, yi, xi]  # only the track ends, not the chunk
+                out[b] = (x, y, tr.ok[0] & usable_b)
         return out
 
     def _end_points(self, st: RgbdFlowState, K: np.ndarray, fr: _WindowFrame, b: int) -> np.ndarray:
