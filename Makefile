@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet --no-cache-dir -e '.[test]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -17,8 +17,10 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/longdpm demo
 
+# A throwaway HOME keeps the user's caches out of the tests; it is removed afterwards.
 test: $(STAMP)
-	HOME=$${LONGDPM_TEST_HOME:-$$(mktemp -d)} MPLBACKEND=Agg $(BIN)/python -m pytest
+	home=$${LONGDPM_TEST_HOME:-$$(mktemp -d)}; trap '[ -n "$$LONGDPM_TEST_HOME" ] || rm -rf "$$home"' EXIT; \
+	HOME=$$home MPLBACKEND=Agg $(BIN)/python -m pytest
 
 clean:
 	rm -rf $(VENV) longdpm-demo
