@@ -167,8 +167,11 @@ def test_window_solve_removes_the_moving_objects_translation_bias(scene, chained
     err_chained, gain_chained = _translation_errors(gt, chained(name))
     assert err < 0.5 * err_chained, (err, err_chained)
     assert abs(gain - 1) < 0.06 and abs(gain - 1) < 0.5 * abs(gain_chained - 1), (gain, gain_chained)
-    assert len(state.window_edges) > 2 * (S - 1)  # consecutive edges plus longer ones were measured
-    assert np.array_equal(state.chained[0], np.eye(4)) and not np.allclose(state.chained, pred.T_chunk_cam)
+    edges = set(state.window_edges)  # every consecutive edge and the longest gap's were measured
+    assert {(a, a + 1) for a in range(S - 1)} <= edges and (0, 8) in edges and len(edges) > 2 * (S - 1), edges
+    assert np.array_equal(state.chained[0], np.eye(4))
+    err_init, _ = _translation_errors(gt, state.chained)  # the solve, not its initialisation, removes the bias
+    assert err < 0.5 * err_init, (err, err_init)
 
 
 @pytest.mark.parametrize("name", ["odyssey", "kubric"])

@@ -70,7 +70,7 @@ RANSAC and ~12 ms for the window solve, ~2 ms per point map.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -268,6 +268,25 @@ class _Track:
         self.ok &= (e < 1.0) & ~jump
         self.err += np.minimum(e, 1.0)
         self.z = z
+
+
+def _chained_tracks(st: RgbdFlowState, a: int, targets: set[int], start: Callable[[], _Track],
+                    motion: Callable[[int, int], np.ndarray], Kinv: np.ndarray, zprobe: np.ndarray,
+                    jump_rel: float) -> Iterator[tuple[int, _Track]]:
+    """Follow frame a's pixels along the chained flows to each target frame in the chunk, nearest first, with
+    one fresh track (``start()``) per direction; ``motion(j, k)`` is the (4, 4) ego-motion T_k_j of one step.
+    Yields (target, track) with the track at that target; it moves on afterwards, so copy what you keep."""
+    S = st.depth.shape[0]
+    for d in (1, -1):
+        dest = sorted((b for b in targets if (b - a) * d > 0 and 0 <= b < S), key=lambda b: abs(b - a))
+        if not dest:
+            continue
+        tr, j = start(), a
+        for b in dest:
+            while j != b:
+                tr.step(st.fwd[j] if d > 0 else st.bwd[j - 1], zprobe[j + d], motion(j, j + d), Kinv[j], jump_rel)
+                j += d
+            yield b, tr
 
 
 def _edges(depth: np.ndarray, rel: float) -> np.ndarray:
@@ -674,23 +693,15 @@ class RgbdFlowPredictor:
             return {b: (none, none, np.zeros(0, bool)) for b in targets if 0 <= b < S}
         x0 = (idx % W).astype(np.float32)[None]
         y0 = (idx // W).astype(np.float32)[None]
+        z0 = zprobe[a].reshape(1, -1)[:, idx]
         out = {}
-        for d in (1, -1):
-            dest = sorted((b for b in targets if (b - a) * d > 0 and 0 <= b < S), key=lambda b: abs(b - a))
-            if not dest:
-                continue
-            tr = _Track(x0, y0, zprobe[a].reshape(1, -1)[:, idx])
-            j = a
-            for b in dest:
-                while j != b:
-                    fmap = st.fwd[j] if d > 0 else st.bwd[j - 1]
-                    tr.step(fmap, zprobe[j + d], P[j + d] @ np.linalg.inv(P[j]), Kinv[j], p.track_jump_rel)
-                    j += d
-                x, y = tr.x[0].copy(), tr.y[0].copy()
-                xi = np.clip(np.rint(x), 0, W - 1).astype(np.intp)
-                yi = np.clip(np.rint(y), 0, H - 1).astype(np.intp)
-                usable_b = st.depth_ok[b, yi, xi] & ~st.edge[b, yi, xi]  # only the track ends, not the chunk
-                out[b] = (x, y, tr.ok[0] & usable_b)
+        for b, tr in _chained_tracks(st, a, targets, lambda: _Track(x0, y0, z0),
+                                     lambda j, k: P[k] @ np.linalg.inv(P[j]), Kinv, zprobe, p.track_jump_rel):
+            x, y = tr.x[0].copy(), tr.y[0].copy()
+            xi = np.clip(np.rint(x), 0, W - 1).astype(np.intp)
+            yi = np.clip(np.rint(y), 0, H - 1).astype(np.intp)
+            usable_b = st.depth_ok[b, yi, xi] & ~st.edge[b, yi, xi]  # only the track ends, not the chunk
+            out[b] = (x, y, tr.ok[0] & usable_b)
         return out
 
     def _end_points(self, st: RgbdFlowState, K: np.ndarray, fr: _WindowFrame, b: int) -> np.ndarray:
@@ -939,29 +950,18 @@ class RgbdFlowPredictor:
                     jd = i + 1 if i + 1 < S else i - 1
                 step1 = i + (1 if jd > i else -1)
                 dyn_at = [step1] + ([jd] if jd != step1 else [])
-            want = tgts | set(dyn_at)
-            for direction in (1, -1):
-                dest = sorted((t for t in want if (t - i) * direction > 0), key=lambda t: abs(t - i))
-                if not dest:
-                    continue
-                tr = _Track(gx, gy, zprobe[i])
-                j = i
-                for t in dest:
-                    while j != t:
-                        fmap = st.fwd[j] if direction > 0 else st.bwd[j - 1]
-                        tr.step(fmap, zprobe[j + direction], T_cam_chunk[j + direction] @ T[j], Kinv[j],
-                                p.track_jump_rel)
-                        j += direction
-                    z, ray, ok, edge_t, n = track_end(tr, t)
-                    if t in dyn_at:  # nearer target first; the longer baseline overrides where it is known
-                        r = residual(i, t, z, ray, ok, n)
-                        known = ok & st.depth_ok[i]
-                        st.residual[i] = np.where(known, r, st.residual[i])
-                        st.dynamic[i] = np.where(known, (r > p.dynamic_threshold_rel) & usable[i] & ~edge_t,
-                                                 st.dynamic[i])
-                        st.residual_known[i] |= known
-                    if t in tgts:
-                        results[(i, t)] = (_transform(T[t], lift(z, ray)), ok, edge_t, tr.err.copy())
+            for t, tr in _chained_tracks(st, i, tgts | set(dyn_at), lambda: _Track(gx, gy, zprobe[i]),
+                                         lambda j, k: T_cam_chunk[k] @ T[j], Kinv, zprobe, p.track_jump_rel):
+                z, ray, ok, edge_t, n = track_end(tr, t)
+                if t in dyn_at:  # nearer target first; the longer baseline overrides where it is known
+                    r = residual(i, t, z, ray, ok, n)
+                    known = ok & st.depth_ok[i]
+                    st.residual[i] = np.where(known, r, st.residual[i])
+                    st.dynamic[i] = np.where(known, (r > p.dynamic_threshold_rel) & usable[i] & ~edge_t,
+                                             st.dynamic[i])
+                    st.residual_known[i] |= known
+                if t in tgts:
+                    results[(i, t)] = (_transform(T[t], lift(z, ray)), ok, edge_t, tr.err.copy())
 
         points, confidence = {}, {}
         f32 = np.float32
