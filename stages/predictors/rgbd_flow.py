@@ -70,7 +70,9 @@ RANSAC and ~12 ms for the window solve, ~2 ms per point map.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -550,11 +552,23 @@ class RgbdFlowPredictor:
         if S < 2:
             return
         gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-        dis = cv2.DISOpticalFlow_create(_PRESETS[self.p.dis_preset])
-        for j in range(S - 1):
+        local = threading.local()
+
+        def pair(j: int) -> tuple[np.ndarray, np.ndarray]:
+            dis = getattr(local, "dis", None)
+            if dis is None:
+                dis = local.dis = cv2.DISOpticalFlow_create(_PRESETS[self.p.dis_preset])
             F = dis.calc(grey[j], grey[j + 1], None)
             B = dis.calc(grey[j + 1], grey[j], None)
-            yield self._fb_map(F, B, gx, gy), self._fb_map(B, F, gx, gy)
+            return self._fb_map(F, B, gx, gy), self._fb_map(B, F, gx, gy)
+
+        # DIS is single-threaded and releases the GIL: later pairs' flows run beside the ego-motion of earlier ones
+        pool = ThreadPoolExecutor(max(1, min(2, cv2.getNumThreads())))
+        try:
+            for job in [pool.submit(pair, j) for j in range(S - 1)]:
+                yield job.result()
+        finally:
+            pool.shutdown(cancel_futures=True)
 
     def _fb_map(self, F: np.ndarray, B: np.ndarray, gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
         """[dx, dy, e] with e = |F(x) + B(x + F(x))| / (fb_threshold_px + fb_threshold_rel |F(x)|), so a vector
