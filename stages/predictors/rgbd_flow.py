@@ -43,7 +43,9 @@ Per chunk of S frames (local index j = 0..S-1):
    while every step passes the forward-backward test, stays inside the image and does not jump surfaces (the
    depth at its new position within ``track_jump_rel`` of its previous point's depth in the new camera).
    P_i(t) is the depth at t at the tracked pixel (nearest sample) lifted in camera t and moved to the chunk frame
-   with T_chunk_cam[t]; P_i(i) is the depth of frame i lifted. Lost tracks (occluded, left the view, no depth
+   with T_chunk_cam[t]; P_i(i) is the depth of frame i lifted. A tracked point whose residual after the
+   ego-motion at t (as in step 5) is below ``static_snap_rel`` x depth is static: it keeps P_i(t) = P_i(i),
+   so static geometry does not pick up flow and depth noise along the track. Lost tracks (occluded, left the view, no depth
    at t) fall back to the static assumption P_i(t) = P_i(i) with low confidence. Invalid depth (0, NaN, below
    ``min_depth_m``) is filled with the nearest valid depth of the frame (its median when none is valid) at
    confidence near 1; depth beyond ``max_depth_m`` (e.g. sky in a rendered log) is clamped to it, same
@@ -171,6 +173,10 @@ class RgbdFlowParams(StageParams):
     """Frames between a source frame and the target its 3D residual (dynamic test) is measured at."""
     dynamic_threshold_rel: float = Field(0.02, gt=0)
     """3D residual after the ego-motion, relative to depth, above which a pixel is flagged dynamic."""
+    static_snap_rel: float = Field(0.02, ge=0)
+    """A tracked point P_i(t) whose 3D residual after the ego-motion at t (measured as the dynamic test's) is
+    below this, relative to depth, is consistent with a static point: it stays at P_i(i), free of the flow and
+    depth noise at t and of camera t's pose error. Default = dynamic_threshold_rel; 0: off."""
     seed: int = 0
     """Seed of the RANSAC subsample and hypotheses (combined with the chunk index)."""
     conf_base: float = 3.0
@@ -975,7 +981,12 @@ class RgbdFlowPredictor:
                                              st.dynamic[i])
                     st.residual_known[i] |= known
                 if t in tgts:
-                    results[(i, t)] = (_transform(T[t], lift(z, ray)), ok, edge_t, tr.err.copy())
+                    X = _transform(T[t], lift(z, ray))
+                    if p.static_snap_rel > 0:
+                        known = ok & st.depth_ok[i]
+                        snap = known & (residual(i, t, z, ray, ok, n) < p.static_snap_rel)
+                        X = np.where(snap[None], _transform(T[i], st.cams[i]), X)
+                    results[(i, t)] = (X, ok, edge_t, tr.err.copy())
 
         points, confidence = {}, {}
         f32 = np.float32
