@@ -288,21 +288,24 @@ def test_every_param_is_documented():
     RgbdFlowParams(icp_iterations=0, window_gaps=())
 
 
-
 @pytest.mark.parametrize("name", ["odyssey", "kubric"])
 def test_static_tracks_stay_at_their_source_point_and_movers_move(scene, name):
     chunk, gt, pred, _ = scene(name)
     unsnapped = RgbdFlowPredictor(RgbdFlowParams(static_snap_rel=0), num_threads=2).predict(chunk, PAIRS)
     P0 = pred.points[(FIRST, FIRST)]
-    for t in (2, 4):
+    for t in (1, 2, 4):
         P, Pu = pred.points[(FIRST, FIRST + t)], unsnapped.points[(FIRST, FIRST + t)]
         g = _gt_points(gt, 0, t)
         gt_moved = np.linalg.norm(g - _gt_points(gt, 0, 0), axis=-1) / gt[0].depth_m
         tracked = pred.confidence[(FIRST, FIRST + t)] > 1.5  # not the static fall-back of a lost track
-        static, moving = tracked & (gt_moved < 1e-6), tracked & (gt_moved > 0.05)
+        # moving: by half the 0.02 threshold or more (the odyssey crowd moves ~1 % of its depth per frame);
+        # clearly moving: by 1.5 x the threshold
+        static, moving = tracked & (gt_moved < 1e-6), tracked & (gt_moved > 0.01)
         kept = np.all(P == P0, axis=-1)
-        assert kept[static].mean() > 0.8 and kept[moving].mean() < 0.1, (t, kept[static].mean(), kept[moving].mean())
+        assert kept[static].mean() > 0.8, (t, kept[static].mean())
+        assert kept[tracked & (gt_moved > 0.03)].mean() < 0.25, t
         assert np.array_equal(P[~kept], Pu[~kept])  # everything else is the tracked point
         err = lambda Q: np.linalg.norm(Q - g, axis=-1) / gt[0].depth_m  # noqa: E731
         assert err(P)[static].mean() < 0.5 * err(Pu)[static].mean(), t
-        assert err(P)[moving].mean() < 1.05 * err(Pu)[moving].mean(), t
+        # a slow mover held still errs by at most its motion, inside the threshold
+        assert err(P)[moving].mean() < 1.2 * err(Pu)[moving].mean(), t

@@ -44,12 +44,12 @@ Per chunk of S frames (local index j = 0..S-1):
    depth at its new position within ``track_jump_rel`` of its previous point's depth in the new camera).
    P_i(t) is the depth at t at the tracked pixel (nearest sample) lifted in camera t and moved to the chunk frame
    with T_chunk_cam[t]; P_i(i) is the depth of frame i lifted. A tracked point whose residual after the
-   ego-motion at t (as in step 5) is below ``static_snap_rel`` x depth is static: it keeps P_i(t) = P_i(i),
-   so static geometry does not pick up flow and depth noise along the track. Lost tracks (occluded, left the view, no depth
-   at t) fall back to the static assumption P_i(t) = P_i(i) with low confidence. Invalid depth (0, NaN, below
-   ``min_depth_m``) is filled with the nearest valid depth of the frame (its median when none is valid) at
-   confidence near 1; depth beyond ``max_depth_m`` (e.g. sky in a rendered log) is clamped to it, same
-   confidence.
+   ego-motion at t (as in step 5) is below ``static_snap_rel`` x depth, on a pixel not flagged dynamic, is
+   static: it keeps P_i(t) = P_i(i), so static geometry does not pick up flow and depth noise along the track.
+   Lost tracks (occluded, left the view, no depth at t) fall back to the static assumption P_i(t) = P_i(i) with
+   low confidence. Invalid depth (0, NaN, below ``min_depth_m``) is filled with the nearest valid depth of the
+   frame (its median when none is valid) at confidence near 1; depth beyond ``max_depth_m`` (e.g. sky in a
+   rendered log) is clamped to it, same confidence.
 5. Dynamic pixels. Each source frame's pixels are tracked ``dynamic_baseline`` frames ahead (behind at the end
    of the chunk; one frame where the longer track is lost). The residual is the relative 3D distance between
    the tracked point and the static prediction (the source's own point seen from the target camera), with its
@@ -90,6 +90,7 @@ from stages.predictors.base import ChunkInput, ChunkPrediction
 _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
             "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 _BIG = 1.0e4  # forward-backward error given to vectors that leave the image / samples outside it
+_FLOW_THREADS = 1  # helper threads computing flows ahead of the ego-motion
 
 
 class RgbdFlowParams(StageParams):
@@ -175,8 +176,9 @@ class RgbdFlowParams(StageParams):
     """3D residual after the ego-motion, relative to depth, above which a pixel is flagged dynamic."""
     static_snap_rel: float = Field(0.02, ge=0)
     """A tracked point P_i(t) whose 3D residual after the ego-motion at t (measured as the dynamic test's) is
-    below this, relative to depth, is consistent with a static point: it stays at P_i(i), free of the flow and
-    depth noise at t and of camera t's pose error. Default = dynamic_threshold_rel; 0: off."""
+    below this, relative to depth, and whose pixel is not flagged dynamic, is consistent with a static point: it
+    stays at P_i(i), free of the flow and depth noise at t and of camera t's pose error. The default is the
+    same value as dynamic_threshold_rel's; 0: off."""
     seed: int = 0
     """Seed of the RANSAC subsample and hypotheses (combined with the chunk index)."""
     conf_base: float = 3.0
@@ -568,8 +570,12 @@ class RgbdFlowPredictor:
             B = dis.calc(grey[j + 1], grey[j], None)
             return self._fb_map(F, B, gx, gy), self._fb_map(B, F, gx, gy)
 
-        # DIS is single-threaded and releases the GIL: later pairs' flows run beside the ego-motion of earlier ones
-        pool = ThreadPoolExecutor(max(1, min(2, cv2.getNumThreads())))
+        if cv2.getNumThreads() <= 1:  # one thread asked for (e.g. one of several workers on a machine)
+            yield from map(pair, range(S - 1))
+            return
+        # DIS gains little from OpenCV's threads at these sizes and releases the GIL: on one helper thread, the
+        # flows of later pairs are computed while the ego-motion of earlier ones runs
+        pool = ThreadPoolExecutor(_FLOW_THREADS)
         try:
             for job in [pool.submit(pair, j) for j in range(S - 1)]:
                 yield job.result()
@@ -896,7 +902,11 @@ class RgbdFlowPredictor:
     def _predict(self, chunk: ChunkInput, pairs: list[tuple[int, int]]) -> tuple[ChunkPrediction, RgbdFlowState]:
         p = self.p
         st = self._prepare(chunk)
-        self._ego_motion(st, chunk, self._flows(st.grey))
+        flows = self._flows(st.grey)
+        try:
+            self._ego_motion(st, chunk, flows)
+        finally:
+            flows.close()  # stops the flow thread at once if the ego-motion raised
         S, H, W = st.depth.shape
         pos = {int(f): j for j, f in enumerate(chunk.frames)}
         local = []
@@ -955,9 +965,11 @@ class RgbdFlowPredictor:
             l0 = Xs[0] - ray[0] * Xs[2]
             l1 = Xs[1] - ray[1] * Xs[2]
             r = np.sqrt(along * along + l0 * l0 + l1 * l1) / st.depth[i]
-            return np.where(ok & st.depth_ok[i] & (Xs[2] > 1e-6), r, 0.0).astype(np.float32)
+            # a tracked point whose static prediction is behind camera jt is not static
+            return np.where(ok & st.depth_ok[i], np.where(Xs[2] > 1e-6, r, _BIG), 0.0).astype(np.float32)
 
         results: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        own: dict[int, np.ndarray] = {}  # i -> (3, H, W) P_i(i) in the chunk frame
         b = p.dynamic_baseline
         for i in range(S):
             tgts = targets.get(i, set())
@@ -970,31 +982,37 @@ class RgbdFlowPredictor:
                     jd = i + 1 if i + 1 < S else i - 1
                 step1 = i + (1 if jd > i else -1)
                 dyn_at = [step1] + ([jd] if jd != step1 else [])
+            snap_residual: dict[int, np.ndarray] = {}
             for t, tr in _chained_tracks(st, i, tgts | set(dyn_at), lambda: _Track(gx, gy, zprobe[i]),
                                          lambda j, k: T_cam_chunk[k] @ T[j], Kinv, zprobe, p.track_jump_rel):
                 z, ray, ok, edge_t, n = track_end(tr, t)
+                snap = t in tgts and p.static_snap_rel > 0
+                r = residual(i, t, z, ray, ok, n) if t in dyn_at or snap else None
                 if t in dyn_at:  # nearer target first; the longer baseline overrides where it is known
-                    r = residual(i, t, z, ray, ok, n)
                     known = ok & st.depth_ok[i]
                     st.residual[i] = np.where(known, r, st.residual[i])
                     st.dynamic[i] = np.where(known, (r > p.dynamic_threshold_rel) & usable[i] & ~edge_t,
                                              st.dynamic[i])
                     st.residual_known[i] |= known
                 if t in tgts:
-                    X = _transform(T[t], lift(z, ray))
-                    if p.static_snap_rel > 0:
-                        known = ok & st.depth_ok[i]
-                        snap = known & (residual(i, t, z, ray, ok, n) < p.static_snap_rel)
-                        X = np.where(snap[None], _transform(T[i], st.cams[i]), X)
-                    results[(i, t)] = (X, ok, edge_t, tr.err.copy())
+                    results[(i, t)] = (_transform(T[t], lift(z, ray)), ok, edge_t, tr.err.copy())
+                if snap:
+                    snap_residual[t] = r
+            if snap_residual:  # once the dynamic test is final: a flagged pixel is never held still
+                own[i] = _transform(T[i], st.cams[i])
+                still = st.depth_ok[i] & ~st.dynamic[i]
+                for t, r in snap_residual.items():
+                    X, ok, edge_t, err = results[(i, t)]
+                    keep = ok & still & (r < p.static_snap_rel)
+                    results[(i, t)] = (np.where(keep[None], own[i], X), ok, edge_t, err)
 
         points, confidence = {}, {}
         f32 = np.float32
-        own: dict[int, np.ndarray] = {}
         bases: dict[int, np.ndarray] = {}
         for (i, t), (gi, gt_) in zip(pairs, local):
-            if gi not in own:
-                own[gi] = _transform(T[gi], st.cams[gi])
+            if gi not in bases:
+                if gi not in own:
+                    own[gi] = _transform(T[gi], st.cams[gi])
                 # per source pixel: x = conf_base - residual penalty - dynamic penalty (float32 throughout)
                 r = np.minimum(st.residual[gi] * f32(1.0 / p.dynamic_threshold_rel), f32(4.0))
                 bases[gi] = f32(p.conf_base) - f32(p.conf_residual_scale) * r - np.where(
