@@ -90,7 +90,6 @@ from stages.predictors.base import ChunkInput, ChunkPrediction
 _PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
             "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 _BIG = 1.0e4  # forward-backward error given to vectors that leave the image / samples outside it
-_FLOW_THREADS = 1  # helper threads computing flows ahead of the ego-motion
 
 
 class RgbdFlowParams(StageParams):
@@ -575,7 +574,7 @@ class RgbdFlowPredictor:
             return
         # DIS gains little from OpenCV's threads at these sizes and releases the GIL: on one helper thread, the
         # flows of later pairs are computed while the ego-motion of earlier ones runs
-        pool = ThreadPoolExecutor(_FLOW_THREADS)
+        pool = ThreadPoolExecutor(1)  # two helpers only oversubscribe 2 cores
         try:
             for job in [pool.submit(pair, j) for j in range(S - 1)]:
                 yield job.result()
