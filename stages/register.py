@@ -13,7 +13,6 @@ from pipeline.stage import ArtifactSpec, Stage, StageContext
 from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import chunk_frame
-from schemas.geometry_np import quat_xyzw_to_matrix
 from schemas.mcap_io import McapArtifactWriter
 from schemas.pairs import overlap
 from schemas.tables import column, make_table, read_table, write_table
@@ -37,8 +36,7 @@ def pair_row(index: int, a: int, b: int, n_frames: int, r: PairRegistration) -> 
 def read_pair_sim3(path) -> Sim3:
     """S_a_b from a committed pair.parquet."""
     t = read_table(path, "pair_transforms")
-    return Sim3(scale=float(column(t, "scale")[0]), R=quat_xyzw_to_matrix(column(t, "quat_xyzw")[0]),
-                t=column(t, "translation")[0])
+    return Sim3.from_quat(column(t, "scale")[0], column(t, "quat_xyzw")[0], column(t, "translation")[0])
 
 
 class RegisterStage(Stage):

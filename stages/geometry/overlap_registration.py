@@ -94,7 +94,7 @@ import numpy as np
 from pydantic import Field
 
 from pipeline.params import StageParams
-from stages.geometry.pose_chain import sim3_from_shared_cameras
+from stages.geometry.pose_chain import shared_camera_translation, sim3_from_shared_cameras
 from stages.geometry.sim3 import Sim3, irls_sim3, umeyama_sim3
 
 __all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "register_pair", "rigidity_mask",
@@ -424,7 +424,7 @@ def _fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None, irls: dict | No
 
 def _blend_camera_translation(S: Sim3, T_a: np.ndarray, T_b: np.ndarray, share: float) -> Sim3:
     """``S`` with t = (1 - share) t + share mean_tau(c_a - s R c_b); ``T_a``, ``T_b``: (|Omega|, 4, 4) poses."""
-    t_cam = (T_a[:, :3, 3] - S.scale * T_b[:, :3, 3] @ S.R.T).mean(axis=0)
+    t_cam = shared_camera_translation(T_a, T_b, S.scale, S.R)
     return Sim3(S.scale, S.R, (1.0 - share) * np.asarray(S.t) + share * t_cam)
 
 

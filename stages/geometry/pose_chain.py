@@ -28,8 +28,13 @@ def sim3_from_shared_cameras(T_a_cam: np.ndarray, T_b_cam: np.ndarray, scale_a_o
     """
     R = rotation_mean(np.einsum("nij,nkj->nik", T_a_cam[:, :3, :3], T_b_cam[:, :3, :3]))
     s = float(scale_a_over_b)
-    t = (T_a_cam[:, :3, 3] - s * T_b_cam[:, :3, 3] @ R.T).mean(axis=0)
-    return Sim3(scale=s, R=R, t=t)
+    return Sim3(scale=s, R=R, t=shared_camera_translation(T_a_cam, T_b_cam, s, R))
+
+
+def shared_camera_translation(T_a_cam: np.ndarray, T_b_cam: np.ndarray, s: float, R: np.ndarray) -> np.ndarray:
+    """(3,) translation of S_a_b = (s, R, t) under which the N shared cameras' centres agree on average:
+    mean of t_a - s R t_b over the poses (N, 4, 4) of the same frames in chunks a and b."""
+    return (T_a_cam[:, :3, 3] - s * T_b_cam[:, :3, 3] @ R.T).mean(axis=0)
 
 
 def depth_scale_ratio(depths_a: np.ndarray, depths_b: np.ndarray) -> float:

@@ -10,7 +10,7 @@ depth (sky, horizon) are left out, as LiDAR-based benchmarks leave them out: a d
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
 
 import numpy as np
 
@@ -32,11 +32,7 @@ class TrackingError:
     sum_no_motion_dynamic: float
 
     def __add__(self, o: "TrackingError") -> "TrackingError":
-        return TrackingError(*(a + b for a, b in zip(self.astuple(), o.astuple())))
-
-    def astuple(self) -> tuple:
-        return (self.sum_all, self.n_all, self.sum_dynamic, self.n_dynamic, self.sum_no_motion,
-                self.sum_no_motion_dynamic)
+        return TrackingError(*(a + b for a, b in zip(astuple(self), astuple(o))))
 
     def metrics(self) -> dict[str, float]:
         div = lambda a, n: float(a / n) if n else float("nan")  # noqa: E731
