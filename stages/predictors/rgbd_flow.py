@@ -225,7 +225,6 @@ class RgbdFlowState:
     inliers: np.ndarray | None = None        # (S-1,) RANSAC inliers per step (0: motion not estimated)
     dynamic: np.ndarray | None = None        # (S, H, W) bool: dynamic flag per source frame
     residual: np.ndarray | None = None       # (S, H, W) float32 relative 3D residual (0 where unknown)
-    residual_known: np.ndarray | None = None  # (S, H, W) bool: where a residual could be measured
     chained: np.ndarray | None = None        # (S, 4, 4) the frame-to-frame chain before the window solve
     static_pixels: list[np.ndarray] = field(default_factory=list)  # S (m,) flat indices of the window solve's
     #                                                                 samples that passed its static test
@@ -614,9 +613,8 @@ class RgbdFlowPredictor:
             fwd, bwd = next(flows)
             st.fwd.append(fwd)
             st.bwd.append(bwd)
-            fm = fwd
-            x1, y1 = (gx + fm[..., 0]).ravel(), (gy + fm[..., 1]).ravel()
-            cand = (fm[..., 2] < 1.0) & usable[j]
+            x1, y1 = (gx + fwd[..., 0]).ravel(), (gy + fwd[..., 1]).ravel()
+            cand = (fwd[..., 2] < 1.0) & usable[j]
             xi = np.clip(np.rint(x1), 0, W - 1).astype(np.intp)
             yi = np.clip(np.rint(y1), 0, H - 1).astype(np.intp)
             cand &= usable[j + 1].ravel()[yi * W + xi].reshape(H, W)
@@ -627,7 +625,7 @@ class RgbdFlowPredictor:
                 sub = rng.choice(idx, p.ransac_samples, replace=False) if idx.size > p.ransac_samples else idx
                 X = flat[j][:, sub].T.astype(np.float64)
                 Y = self._flow_targets(st.depth[j + 1], x1[sub], y1[sub], K[j + 1])
-                T_rel, inl = self._ransac(X, Y, X[:, 2], rng, prev_T)
+                T_rel, inl = self._ransac(X, Y, rng, prev_T)
                 st.inliers[j] = int(inl.sum())
                 if T_rel is not None and p.icp_iterations > 0 and not p.window_gaps:
                     # without a window solve (whose edges refine), refine here on pixels whose flow agrees with
@@ -638,7 +636,7 @@ class RgbdFlowPredictor:
                     Ya = self._flow_targets(st.depth[j + 1], x1[pool], y1[pool], K[j + 1])
                     pick = np.flatnonzero(_within(T_rel, Xa, Ya, p.ransac_threshold_rel))[:p.icp_samples]
                     if pick.size >= p.min_matches:
-                        mag = np.hypot(fm[..., 0], fm[..., 1]).ravel()[pool[pick]]
+                        mag = np.hypot(fwd[..., 0], fwd[..., 1]).ravel()[pool[pick]]
                         T_rel = self._refine(T_rel, Xa[pick], Ya[pick], mag, st.cams[j + 1], st.normals[j + 1],
                                              K[j + 1])[0]
             if T_rel is None:
@@ -656,9 +654,10 @@ class RgbdFlowPredictor:
         p = self.p
         S = st.depth.shape[0]
         P0 = np.linalg.inv(st.T_chunk_cam)  # (S, 4, 4) chunk -> camera, the chained initialisation
+        P0inv, Kinv = np.linalg.inv(P0), np.linalg.inv(K)
         zprobe = _probe_depth(st)
         packed = [_packed_grey(g, p.photo_blur_px) for g in st.grey] if p.photo_sigma > 0 else None
-        frames = [self._window_frame(st, K, P0, zprobe, packed, a, rng) for a in range(S)]
+        frames = [self._window_frame(st, K, Kinv, P0, P0inv, zprobe, packed, a, rng) for a in range(S)]
         st.static_pixels = [f.idx[f.static] for f in frames]
         # consecutive edges first: chained, they initialise (and select the static pixels of) the longer ones
         edges = {(a, a + 1): self._edge(st, K, P0, frames[a], a + 1, packed) for a in range(S - 1)}
@@ -676,21 +675,23 @@ class RgbdFlowPredictor:
                   if edges[(a, a + 1)] is None]
         st.T_chunk_cam = np.linalg.inv(_pose_graph(P, graph, p.window_iterations))
 
-    def _window_frame(self, st: RgbdFlowState, K: np.ndarray, P: np.ndarray, zprobe: np.ndarray,
-                      packed: list[np.ndarray] | None, a: int, rng: np.random.Generator) -> _WindowFrame:
+    def _window_frame(self, st: RgbdFlowState, K: np.ndarray, Kinv: np.ndarray, P: np.ndarray, Pinv: np.ndarray,
+                      zprobe: np.ndarray, packed: list[np.ndarray] | None, a: int,
+                      rng: np.random.Generator) -> _WindowFrame:
         """Sample ``window_samples`` usable pixels of frame a, track them (sparse) to every edge target a + g
         and up to static_baseline frames away (forward, or backward where the chunk ends sooner), and run the
         static test on the longest baseline that keeps static_min_tracked of them: RANSAC on those matches
-        (prior: the chained motion P); samples within its inlier threshold are static."""
+        (prior: the chained motion P, chunk -> camera, with its inverses Pinv); samples within its inlier
+        threshold are static."""
         p = self.p
-        S, H, W = st.depth.shape
+        S = st.depth.shape[0]
         idx = np.flatnonzero(st.depth_ok[a] & ~st.edge[a])
         if idx.size > p.window_samples:
             idx = rng.choice(idx, p.window_samples, replace=False)
         fw, bw = min(p.static_baseline, S - 1 - a), min(p.static_baseline, a)
         d = 1 if fw >= bw else -1
         reach = [a + d * g for g in range(1, max(fw, bw) + 1)]
-        ends = self._sparse_tracks(st, P, zprobe, np.linalg.inv(K), a, idx,
+        ends = self._sparse_tracks(st, P, Pinv, zprobe, Kinv, a, idx,
                                    ({a + g for g in p.window_gaps} | set(reach)) - {a})
         # the longest baseline at which enough tracks survive (fast forward motion loses most long tracks)
         tracked = [b for b in reach if idx.size and ends[b][2].mean() >= p.static_min_tracked]
@@ -702,13 +703,14 @@ class RgbdFlowPredictor:
         ok = ends[b_s][2] if b_s != a else np.zeros(idx.size, bool)
         if ok.sum() >= p.min_matches:
             Y = self._end_points(st, K, fr, b_s)
-            T, _ = self._ransac(X[ok], Y[ok], X[ok, 2], rng, P[b_s] @ np.linalg.inv(P[a]))
+            T, _ = self._ransac(X[ok], Y[ok], rng, P[b_s] @ Pinv[a])
             if T is not None:
                 fr.static = ok & _within(T, X, Y, p.ransac_threshold_rel)
         return fr
 
-    def _sparse_tracks(self, st: RgbdFlowState, P: np.ndarray, zprobe: np.ndarray, Kinv: np.ndarray, a: int,
-                       idx: np.ndarray, targets: set[int]) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    def _sparse_tracks(self, st: RgbdFlowState, P: np.ndarray, Pinv: np.ndarray, zprobe: np.ndarray,
+                       Kinv: np.ndarray, a: int, idx: np.ndarray, targets: set[int]
+                       ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Chain the flows from frame a's pixels idx (n,) to each target (as the dense tracks of step 4):
         target b -> (x, y (n,) float32 track end, ok (n,) alive with usable depth at the end)."""
         p = self.p
@@ -721,7 +723,7 @@ class RgbdFlowPredictor:
         z0 = zprobe[a].reshape(1, -1)[:, idx]
         out = {}
         for b, tr in _chained_tracks(st, a, targets, lambda: _Track(x0, y0, z0),
-                                     lambda j, k: P[k] @ np.linalg.inv(P[j]), Kinv, zprobe, p.track_jump_rel):
+                                     lambda j, k: P[k] @ Pinv[j], Kinv, zprobe, p.track_jump_rel):
             x, y = tr.x[0].copy(), tr.y[0].copy()
             xi = np.clip(np.rint(x), 0, W - 1).astype(np.intp)
             yi = np.clip(np.rint(y), 0, H - 1).astype(np.intp)
@@ -769,10 +771,11 @@ class RgbdFlowPredictor:
              + ay * ((1 - ax) * depth1[y1, x0] + ax * depth1[y1, x1]))
         return _lift(z, x.astype(np.float64), y.astype(np.float64), np.linalg.inv(K1)).T
 
-    def _ransac(self, X: np.ndarray, Y: np.ndarray, z: np.ndarray, rng: np.random.Generator,
+    def _ransac(self, X: np.ndarray, Y: np.ndarray, rng: np.random.Generator,
                 prior: np.ndarray) -> tuple[np.ndarray | None, np.ndarray]:
         """T (4x4) mapping camera j points X onto camera j+1 points Y (None if too few inliers), inlier mask."""
         p = self.p
+        z = X[:, 2]
         n = X.shape[0]
         M = p.ransac_iterations
         tri = rng.integers(0, n, (M, 3))
@@ -926,7 +929,6 @@ class RgbdFlowPredictor:
         usable = st.depth_ok & ~st.edge
         st.dynamic = np.zeros((S, H, W), bool)
         st.residual = np.zeros((S, H, W), np.float32)
-        st.residual_known = np.zeros((S, H, W), bool)
 
         # what a track's end samples, packed for one nearest-neighbour remap per evaluation:
         # [signed depth (0: invalid, < 0: on a depth edge), normal x, y, z]
@@ -992,7 +994,6 @@ class RgbdFlowPredictor:
                     st.residual[i] = np.where(known, r, st.residual[i])
                     st.dynamic[i] = np.where(known, (r > p.dynamic_threshold_rel) & usable[i] & ~edge_t,
                                              st.dynamic[i])
-                    st.residual_known[i] |= known
                 if t in tgts:
                     results[(i, t)] = (_transform(T[t], lift(z, ray)), ok, edge_t, tr.err.copy())
                 if snap:
