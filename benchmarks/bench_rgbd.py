@@ -321,8 +321,7 @@ def markdown(results: list[dict], mono: list[dict], env: dict) -> str:
 
 
 def goals(r: dict) -> list[str]:
-    rows = {row["key"] + (f"@{row['open3d']['depth_trunc']:g}" if row["key"] == "v" else ""): row
-            for row in r["rows"]}
+    rows = {row["key"]: row for row in r["rows"] if row["key"] != "v"}  # Open3D's rows: o3d below
     if "i" not in rows:
         return []
     ours = rows["i"]["eval"]

@@ -29,25 +29,17 @@ if __name__ == "__main__":  # must happen before numpy is imported
         os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = _n
 
 import numpy as np  # noqa: E402
-import yaml  # noqa: E402
 
 from schemas.pairs import required_pairs  # noqa: E402
 from stages.io.ground_truth import read_gt_frames  # noqa: E402
 from stages.io.source_log import SourceLog  # noqa: E402
 from stages.predictors.base import ChunkInput, validate_prediction  # noqa: E402
-from stages.predictors.rgbd_flow import RgbdFlowParams, RgbdFlowPredictor  # noqa: E402
+from stages.predictors.rgbd_flow import RgbdFlowPredictor  # noqa: E402
 from stages.synth.writer import synthesize  # noqa: E402
 
+from rgbd_diagnose import load_chunk, rgbd_params, rot_deg  # noqa: E402  (benchmarks/, the script's folder)
+
 FRAMES = 16
-
-
-def load_chunk(path: str) -> ChunkInput:
-    log = SourceLog(path)
-    times = log.frame_times()
-    frames = log.read_frames(int(times[0]), int(times[FRAMES - 1]))
-    return ChunkInput(chunk=0, frames=np.arange(FRAMES), log_time_ns=np.asarray(times[:FRAMES]),
-                      rgb=np.stack([f.rgb for f in frames]), depth_m=np.stack([f.depth_m for f in frames]),
-                      K=np.stack([f.K for f in frames]), source_path=path)
 
 
 def pose_errors(path: str, chunk: ChunkInput, T_pred: np.ndarray) -> tuple[float, float, float]:
@@ -55,7 +47,7 @@ def pose_errors(path: str, chunk: ChunkInput, T_pred: np.ndarray) -> tuple[float
     gt = read_gt_frames(path, int(chunk.log_time_ns[0]), int(chunk.log_time_ns[-1]))
     T_gt = np.linalg.inv(gt[0].T_world_cam) @ np.stack([g.T_world_cam for g in gt])
     E = np.linalg.inv(T_gt) @ T_pred
-    rot = np.degrees(np.arccos(np.clip((np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    rot = rot_deg(E[:, :3, :3])
     return float(rot.max()), float(np.linalg.norm(E[:, :3, 3], axis=1).max()), float(np.median(gt[0].depth_m))
 
 
@@ -71,14 +63,12 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], help="RgbdFlowParams field=value (repeatable)")
     args = ap.parse_args()
 
-    kw = {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in args.set)}
-    if args.preset is not None:
-        kw["dis_preset"] = args.preset
-    params = RgbdFlowParams(**kw)
+    params = rgbd_params(args.set + ([f"dis_preset={args.preset}"] if args.preset is not None else []))
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, f"{args.scene}.mcap")
         synthesize(path, args.scene, FRAMES, 1, args.width, args.height)
-        chunk = load_chunk(path)
+        log = SourceLog(path)
+        chunk = load_chunk(log, np.asarray(log.frame_times(), np.int64), 0, FRAMES - 1, 0)
         pairs = required_pairs((0, FRAMES - 1), None, (12, 27))
         predictor = RgbdFlowPredictor(params, num_threads=args.threads)
         pred = predictor.predict(chunk, pairs)  # warm-up

@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/rgbd_diagnose.py LOG.mcap [--length 16] [--overlap 4] [--chunks N | --only K,K]
         [--set name=value ...] [--oracle mask|flow|both] [--steps] [--per-chunk]
 
-Runs the predictor on the log's chunks (the pipeline's L / O split) and, for every consecutive frame step
+Runs the predictor on chunks of ``--length`` frames starting every length - overlap frames (the pipeline's
+L / O split, without its end-anchored last chunk) and, for every consecutive frame step
 j -> j+1 inside a chunk, compares the estimated relative motion ``T_{j+1}_j`` with the ground truth: the
 translation's projection on the true translation over its true length ("gain": 1 = right length, < 1 = short),
 the part of the translation error orthogonal to it, and the rotation error. Per chunk it compares the chunk's
@@ -36,7 +37,7 @@ from stages.predictors.base import ChunkInput  # noqa: E402
 from stages.predictors.rgbd_flow import RgbdFlowParams, RgbdFlowPredictor, RgbdFlowState  # noqa: E402
 
 
-def _rot_deg(R: np.ndarray) -> np.ndarray:
+def rot_deg(R: np.ndarray) -> np.ndarray:
     """Rotation angles (deg) of (..., 3, 3) matrices."""
     tr = np.trace(R, axis1=-2, axis2=-1)
     return np.degrees(np.arccos(np.clip((tr - 1) / 2, -1, 1)))
@@ -78,14 +79,16 @@ class _Oracle(RgbdFlowPredictor):
             yield self._fb_map(F, B, gx, gy), self._fb_map(B, F, gx, gy)
 
 
-def _chunk(log: SourceLog, times: np.ndarray, s: int, e: int, k: int) -> ChunkInput:
+def load_chunk(log: SourceLog, times: np.ndarray, s: int, e: int, k: int) -> ChunkInput:
+    """Chunk k = frames s..e (inclusive) of the log, with depth and intrinsics; ``times``: the frame log times."""
     frames = log.read_frames(int(times[s]), int(times[e]))
     return ChunkInput(chunk=k, frames=np.arange(s, e + 1), log_time_ns=times[s:e + 1],
                       rgb=np.stack([f.rgb for f in frames]), depth_m=np.stack([f.depth_m for f in frames]),
                       K=np.stack([f.K for f in frames]), source_path=str(log.path))
 
 
-def _params(sets: list[str]) -> RgbdFlowParams:
+def rgbd_params(sets: list[str]) -> RgbdFlowParams:
+    """RgbdFlowParams from ``field=value`` strings (YAML values)."""
     return RgbdFlowParams(**{k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in sets)})
 
 
@@ -111,7 +114,7 @@ def main() -> None:
     t_gt, T_gt = read_gt_poses(args.log)
     if not np.array_equal(t_gt, times):
         raise SystemExit(f"{args.log}: ground-truth and image times differ")
-    params = _params(args.set)
+    params = rgbd_params(args.set)
     n = len(times)
     starts = list(range(0, max(n - args.overlap, 1), args.length - args.overlap))[:args.chunks]
     chosen = None if args.only is None else {int(c) for c in args.only.split(",")}
@@ -121,7 +124,7 @@ def main() -> None:
         e = min(s + args.length, n) - 1
         if e <= s or (chosen is not None and k not in chosen):
             continue
-        chunk = _chunk(log, times, s, e, k)
+        chunk = load_chunk(log, times, s, e, k)
         if args.oracle:
             gt = read_gt_frames(args.log, int(times[s]), int(times[e]))
             pred = _Oracle(params, gt, args.oracle in ("mask", "both"), args.oracle in ("flow", "both"))
@@ -137,16 +140,16 @@ def main() -> None:
             L = np.linalg.norm(tg)
             gain.append(float(te @ tg / max(L * L, 1e-12)))
             ortho.append(float(np.linalg.norm(te - gain[-1] * tg) / max(L, 1e-12)))
-            rot.append(float(_rot_deg(Re[:3, :3].T @ Rg[:3, :3])))
+            rot.append(float(rot_deg(Re[:3, :3].T @ Rg[:3, :3])))
             tlen.append(L)
             inliers.append(int(st.inliers[j]))
             if args.steps:
                 print(f"chunk {k} frame {s + j}->{s + j + 1}: |t| {L * 100:.2f} cm gain {gain[-1]:.3f} "
-                      f"ortho {ortho[-1]:.3f} rot err {rot[-1]:.3f} deg (rot {float(_rot_deg(Rg[:3, :3])):.3f} "
+                      f"ortho {ortho[-1]:.3f} rot err {rot[-1]:.3f} deg (rot {float(rot_deg(Rg[:3, :3])):.3f} "
                       f"deg), matches {st.matches[j]} inliers {st.inliers[j]}")
         E = np.linalg.inv(Tg[-1]) @ Te[-1]
         drift_t.append(float(np.linalg.norm(E[:3, 3])))
-        drift_r.append(float(_rot_deg(E[:3, :3])))
+        drift_r.append(float(rot_deg(E[:3, :3])))
         pg = np.linalg.norm(np.diff(Tg[:, :3, 3], axis=0), axis=1).sum()
         pe = np.linalg.norm(np.diff(Te[:, :3, 3], axis=0), axis=1).sum()
         path_ratio.append(float(pe / max(pg, 1e-12)))

@@ -20,11 +20,11 @@ FIRST = 100  # global index of the chunk's first frame: pairs use global frame n
 PAIRS = required_pairs((FIRST, FIRST + S - 1), (FIRST - 12, FIRST + 3), (FIRST + 12, FIRST + 27))
 
 
-def _chunk(path, first: int = FIRST) -> ChunkInput:
+def _chunk(path) -> ChunkInput:
     log = SourceLog(path)
     times = log.frame_times()
     frames = log.read_frames(int(times[0]), int(times[S - 1]))
-    return ChunkInput(chunk=3, frames=np.arange(first, first + S), log_time_ns=np.asarray(times[:S]),
+    return ChunkInput(chunk=3, frames=np.arange(FIRST, FIRST + S), log_time_ns=np.asarray(times[:S]),
                       rgb=np.stack([f.rgb for f in frames]), depth_m=np.stack([f.depth_m for f in frames]),
                       K=np.stack([f.K for f in frames]), source_path=str(path))
 
