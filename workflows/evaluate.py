@@ -87,9 +87,10 @@ def tracking_metrics(run_dir: str | Path, source: str, median_scale: bool) -> di
     return total.metrics() if total.n_all else {}
 
 
-def evaluate_run(run_dir: str | Path, align: str = "sim3") -> dict:
+def evaluate_run(run_dir: str | Path, align: str = "sim3", tracking: dict | None = None) -> dict:
     """Metrics of a run against its log's /gt/ poses; writes eval/metrics.json and eval/trajectory.png
-    (eval/metrics_se3.json and eval/trajectory_se3.png for ``align="se3"``)."""
+    (eval/metrics_se3.json and eval/trajectory_se3.png for ``align="se3"``). ``tracking``: the tracking EPE
+    metrics of :func:`tracking_metrics` when the caller has them already (they depend on predict only)."""
     from stages.eval.plot import plot_trajectory_topdown
     from stages.geometry.trajectory_metrics import evaluate_poses
     from stages.io.ground_truth import has_ground_truth, has_scene_ground_truth, read_gt_poses
@@ -110,7 +111,8 @@ def evaluate_run(run_dir: str | Path, align: str = "sim3") -> dict:
     metrics["boundary_jump_world"] = jump
     metrics["boundary_jump"] = jump * float(ev.alignment.scale)  # in ground-truth units (metres)
     if has_scene_ground_truth(source):  # per-pixel ground truth: dense tracking EPE too (median-scaled unless se3)
-        metrics.update(tracking_metrics(run_dir, source, median_scale=align != "se3"))
+        metrics.update(tracking if tracking is not None else
+                       tracking_metrics(run_dir, source, median_scale=align != "se3"))
     out = store.root / "eval"
     out.mkdir(parents=True, exist_ok=True)
     suffix = "" if align == "sim3" else f"_{align}"  # the default alignment keeps the plain names
