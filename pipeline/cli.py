@@ -15,7 +15,7 @@ import time
 import traceback
 from pathlib import Path
 
-from pipeline.errors import LongdpmError
+from pipeline.errors import ConfigError, LongdpmError
 
 DEMO_DIR = "longdpm-demo"
 
@@ -92,6 +92,20 @@ def build_parser() -> argparse.ArgumentParser:
     reg.add_argument("--height", type=int, default=96)
     reg.add_argument("--scenes", nargs="+", default=["kubric", "odyssey", "driving"])
     reg.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                     help="extra param override for every run, e.g. predict.oracle.camera_dynamic_gain=0")
+
+    abl = bsub.add_parser("ablation", help="base-window / overlap / full / full-sim3 on kubric/odyssey/driving")
+    abl.add_argument("--out", required=True, metavar="DIR")
+    abl.add_argument("--frames", type=int, default=300)
+    abl.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    abl.add_argument("--lengths", type=int, nargs="+", default=[8, 16], help="chunk lengths L")
+    abl.add_argument("--overlap", type=int, default=4)
+    abl.add_argument("--width", type=int, default=128)
+    abl.add_argument("--height", type=int, default=96)
+    abl.add_argument("--scenes", nargs="+", default=["kubric", "odyssey", "driving"])
+    abl.add_argument("--variants", nargs="+", default=["base-window", "overlap", "full", "full-sim3"])
+    abl.add_argument("--jobs", type=int, default=2, help="(family, seed, length) runs in parallel")
+    abl.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                      help="extra param override for every run, e.g. predict.oracle.camera_dynamic_gain=0")
 
     p = sub.add_parser("config", help="configuration")
@@ -246,6 +260,16 @@ def cmd_import(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.bench_command == "ablation":
+        from workflows import bench_ablation
+
+        unknown = sorted(set(args.variants) - set(bench_ablation.VARIANTS))
+        if unknown:
+            raise ConfigError(f"unknown --variants {', '.join(unknown)} (known: {', '.join(bench_ablation.VARIANTS)})")
+        bench_ablation.run_benchmark(Path(args.out), args.frames, args.seeds, args.lengths, args.overlap, args.width,
+                                     args.height, args.scenes, args.variants, args.overrides, args.jobs)
+        print(f"wrote {Path(args.out) / 'ablation.md'} and ablation.png")
+        return 0
     from workflows.bench_registration import run_benchmark
 
     run_benchmark(Path(args.out), args.frames, args.seeds, args.width, args.height, args.scenes,

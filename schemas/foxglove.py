@@ -9,6 +9,7 @@ from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.PackedElementField_pb2 import PackedElementField
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from schemas.geometry_np import matrix_to_quat_xyzw
 
@@ -85,3 +86,25 @@ def confidence_preview(confidence: np.ndarray) -> np.ndarray:
     c = np.log(np.maximum(confidence, 1e-6))
     hi = float(np.percentile(c, 99)) if c.size else 1.0
     return np.clip(255.0 * c / max(hi, 1e-6), 0, 255).astype(np.uint8)
+
+
+def id_colour(track_id: int) -> tuple[float, float, float]:
+    """A stable, well-spread RGB colour in [0, 1] per id (golden-ratio hue steps)."""
+    import colorsys
+
+    return colorsys.hsv_to_rgb((int(track_id) * 0.6180339887) % 1.0, 0.85, 0.95)
+
+
+def line_strips(strips: list[np.ndarray], ids: list[str], rgb: list[tuple[float, float, float]], frame_id: str,
+                log_time_ns: int, thickness_px: float = 2.0) -> SceneUpdate:
+    """foxglove.SceneUpdate with one entity per polyline (points (n_i, 3)), drawn at a constant pixel width."""
+    msg = SceneUpdate()
+    for pts, ident, (r, g, b) in zip(strips, ids, rgb):
+        e = msg.entities.add(frame_id=frame_id, id=ident)
+        e.timestamp.FromNanoseconds(int(log_time_ns))
+        line = e.lines.add(type=0, thickness=thickness_px, scale_invariant=True)  # 0 = LINE_STRIP
+        line.pose.orientation.w = 1.0
+        line.color.r, line.color.g, line.color.b, line.color.a = r, g, b, 1.0
+        for x, y, z in np.asarray(pts, dtype=np.float64):
+            line.points.add(x=x, y=y, z=z)
+    return msg

@@ -33,5 +33,8 @@ WORLD_CAMERA = "/longdpm/world/T_world_cam"        # foxglove.FrameTransform wor
 WORLD_CONFIDENCE_IMAGE = "/longdpm/world/confidence_image"  # foxglove.RawImage mono8
 WORLD_CALIBRATION = "/longdpm/world/calibration"   # foxglove.CameraCalibration
 WORLD_IMAGE = "/longdpm/world/image"               # foxglove.CompressedImage (the source frame, for overlay)
+WORLD_TRACKS = "/longdpm/world/tracks"             # foxglove.SceneUpdate: trajectories as line strips, by id
+WORLD_CAMERA_PATH = "/longdpm/world/camera_path"   # foxglove.SceneUpdate: the camera centres as a line strip
+WORLD_STATIC_MAP = "/longdpm/world/static_map"     # foxglove.PointCloud: decimated accumulated static points
 
 PROVENANCE_METADATA = "longdpm.provenance"         # MCAP metadata record name

@@ -1,86 +1,151 @@
-"""associate: link the dynamic tracklets of adjacent chunks across their boundary (paper section 3.3).
+"""associate: link the dynamic tracklets of adjacent chunks across their boundary (paper sections 3.3-3.4).
 
-Per pair (a, b): the reference-row tracks of both chunks over the overlap times, P_{s_a}(t) and P_{s_b}(t),
-are brought into chunk a's frame with the registered S_a_b, filtered to confident moving candidates,
-subsampled, gated by endpoint distance and matched one-to-one on the multi-cue cost.
+Per pair (a, b): the reference-row tracks of both chunks over the overlap times, P_{s_a}(t) and P_{s_b}(t), are
+brought into chunk a's frame with register's S_a_b, seeded on a regular pixel grid among confident moving pixels,
+gated, scored and matched one-to-one (``stages.geometry.tracklets``). The matches then refine S_a_b (eq. 5-7,
+``stages.geometry.refine``) when they are numerous and a held-out residual says they help; the decision and its
+reason go to ``refinement.parquet`` next to register's fallback record, and fuse chains that table's S_a_b.
 """
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 from pydantic import Field
 
-from pipeline.params import StageParams
 from pipeline.stage import ArtifactSpec, Stage, StageContext
 from schemas.pairs import overlap
-from schemas.tables import make_table, write_table
-from stages.geometry.tracklets import associate, dynamic_candidates
+from schemas.tables import column, make_table, read_table, write_table
+from stages.geometry.refine import Refinement, refine_alignment
+from stages.geometry.sim3 import Sim3
+from stages.geometry.tracklets import AssociationParams, associate_tracklets, seed_stride, seed_tracklets
 from stages.register import read_pair_sim3
 
 TRACK_ID_CHUNK_SHIFT = 32
 
 
-class AssociateParams(StageParams):
-    max_seeds: int = Field(2000, ge=1)
-    """Most candidate tracklets per chunk and pair (subsampled on a regular pixel grid)."""
-    min_confidence: float = Field(1.5, gt=0)
-    """Candidates need a mean confidence over the overlap above this (confidences are >= 1, V-DPM style)."""
-    min_displacement_rel: float = Field(0.01, ge=0)
-    """Candidates must move more than this fraction of the median depth over the overlap (drops static ones)."""
-    gate_rel: float = Field(0.05, gt=0)
-    """Endpoint gate radius gamma_p, as a fraction of the median depth."""
-    max_cost: float = Field(0.5, gt=0)
-    """Pairs costing more than this are never matched."""
-    w_traj: float = Field(1.0, ge=0)
-    """lambda_traj: weight of the mean trajectory gap (relative to median depth)."""
-    w_vel: float = Field(1.0, ge=0)
-    """lambda_vel: weight of the speed difference (relative to median depth per frame)."""
-    w_dir: float = Field(0.5, ge=0)
-    """lambda_dir: weight of the direction mismatch (1 - cos) / 2."""
+def local_track_id(chunk: int, pixel: np.ndarray) -> np.ndarray:
+    """Local track id of pixels of a chunk's reference frame: chunk << 32 | pixel."""
+    return (np.int64(chunk) << TRACK_ID_CHUNK_SHIFT) + np.asarray(pixel, dtype=np.int64)
 
 
-def reference_tracklets(maps: dict, ref_frame: int, times: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """(H*W, T, 3) tracks of the reference frame's pixels over ``times`` and their mean confidence (H*W,)."""
-    tracks = np.stack([maps[(ref_frame, t)][0].reshape(-1, 3) for t in times], axis=1)
-    conf = np.mean([maps[(ref_frame, t)][1].reshape(-1) for t in times], axis=0)
-    return tracks, conf
+class AssociateParams(AssociationParams):
+    enabled: bool = True
+    """false: no association, no refinement, no boundary continuity (the overlap-abstraction variant)."""
+    refine: Literal["none", "se3", "sim3"] = "se3"
+    """Refinement of S_a_b on the matches (eq. 5-7): se3 keeps the static fit's scale, sim3 refits it."""
+    lambda_cam: float = Field(0.1, ge=0)
+    """Total weight of the overlap camera centres relative to the matched tracks' total weight (eq. 5)."""
+    refine_min_matches: int = Field(50, ge=3)
+    """Fewest matches for a refinement."""
+    refine_min_regions: int = Field(2, ge=2)
+    """Fewest moving regions with matches: each is held out in turn to test the refinement."""
+    refine_kernel_rel: float = Field(0.02, gt=0)
+    """Cauchy kernel width of the refinement's robust weights, relative to chunk a's median depth."""
+    refine_margin: float = Field(0.1, ge=0, lt=1)
+    """The held-out residual must fall by at least this fraction for the refinement to be used."""
+
+
+def _own_depth(points_ref: np.ndarray) -> np.ndarray:
+    """(P,) depth of a chunk's reference-frame points in the chunk frame (= that frame's camera): z."""
+    return points_ref.reshape(-1, 3)[:, 2].astype(np.float64)
 
 
 class AssociateStage(Stage):
     name = "associate"
-    version = "1"
+    version = "2"
     Params = AssociateParams
     upstream = ("chunk", "predict", "register")
     unit_kind = "pair"
-    outputs = {"matches": ArtifactSpec("matches.parquet", "parquet", "track_a <-> track_b with cost")}
+    outputs = {"matches": ArtifactSpec("matches.parquet", "parquet", "matched tracklets a <-> b with cues"),
+               "seeds": ArtifactSpec("seeds.parquet", "parquet", "candidate seed tracklets of both chunks"),
+               "refinement": ArtifactSpec("refinement.parquet", "parquet",
+                                          "S_a_b for fuse, refined or static, with the decision")}
 
     def run(self, ctx: StageContext) -> dict:
-        from stages.io.pointmaps import read_pointmaps
-        from stages.predict import chunk_ranges
+        from stages.io.chunks import chunk_ranges
+        from stages.io.pointmaps import read_cameras, read_pointmaps
 
         p: AssociateParams = ctx.params
         a, b = ctx.index, ctx.index + 1
         _, _, ranges = chunk_ranges(ctx)
         lo, hi = overlap(ranges[a], ranges[b])
         times = list(range(lo, hi + 1))
-        S_a_b = read_pair_sim3(ctx.input("register", f"pair-{ctx.index:05d}", "pair.parquet"))
+        pair_path = ctx.input("register", f"pair-{ctx.index:05d}", "pair.parquet")
+        S_static = read_pair_sim3(pair_path)
+        reg = read_table(pair_path, "pair_transforms")
+        reg_level, reg_reason = int(column(reg, "fallback_level")[0]), str(column(reg, "fallback_reason")[0])
+        if not p.enabled:
+            self._write(ctx, a, b, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64),
+                        np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), 1, None)
+            self._write_refinement(ctx, reg_level, reg_reason, p.refine, Refinement(
+                S_static, False, "associate.enabled=false: register's S_a_b", 0, 0, float("nan"), float("nan")))
+            return {"enabled": False, "matches": 0, "refined": False}
         sa, sb = ranges[a][0], ranges[b][0]
-        maps_a = read_pointmaps(ctx.input("predict", f"chunk-{a:05d}", "pointmaps.mcap"), {(sa, t) for t in times})
+        maps_a = read_pointmaps(ctx.input("predict", f"chunk-{a:05d}", "pointmaps.mcap"),
+                                {(sa, t) for t in [sa, *times]})
         maps_b = read_pointmaps(ctx.input("predict", f"chunk-{b:05d}", "pointmaps.mcap"), {(sb, t) for t in times})
-        tracks_a, conf_a = reference_tracklets(maps_a, sa, times)
-        tracks_b, conf_b = reference_tracklets(maps_b, sb, times)
-        tracks_b = S_a_b.apply(tracks_b)
-        scale = max(float(np.median(np.linalg.norm(tracks_a[:, 0], axis=1))), 1e-12)
-        cand = []
-        for tracks, conf in ((tracks_a, conf_a), (tracks_b, conf_b)):
-            idx = dynamic_candidates(tracks, conf, p.min_confidence, p.min_displacement_rel * scale)
-            stride = max(1, int(np.ceil(len(idx) / p.max_seeds)))
-            cand.append(idx[::stride])
-        ia, ib, cost = associate(tracks_a[cand[0]], tracks_b[cand[1]], scale, p.gate_rel * scale, p.max_cost,
-                                 p.w_traj, p.w_vel, p.w_dir)
-        pa, pb = cand[0][ia], cand[1][ib]
-        dist = np.linalg.norm(tracks_a[pa] - tracks_b[pb], axis=2).mean(axis=1) / scale if len(pa) else np.zeros(0)
+        H, W = maps_a[(sa, sa)][1].shape
+        tr_a = np.stack([maps_a[(sa, t)][0].reshape(-1, 3) for t in times], axis=1).astype(np.float64)
+        tr_b_own = np.stack([maps_b[(sb, t)][0].reshape(-1, 3) for t in times], axis=1).astype(np.float64)
+        conf_a = np.stack([maps_a[(sa, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
+        conf_b = np.stack([maps_b[(sb, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
+        depth_a, depth_b_own = _own_depth(maps_a[(sa, sa)][0]), _own_depth(maps_b[(sb, sb)][0])
+        seeds, regions = [], []
+        for tr, conf, depth in ((tr_a, conf_a, depth_a), (tr_b_own, conf_b, depth_b_own)):
+            valid = np.isfinite(tr).all(axis=(1, 2)) & np.isfinite(conf).all(axis=1) & (depth > 0)
+            disp = np.linalg.norm(tr - tr[:, :1], axis=2).max(axis=1)
+            disp_rel = np.where(valid, disp / np.where(depth > 0, depth, 1.0), 0.0)
+            idx, reg_lab = seed_tracklets(conf.mean(axis=1).reshape(H, W), disp_rel.reshape(H, W),
+                                          valid.reshape(H, W), p)
+            seeds.append(idx)
+            regions.append(reg_lab)
+        tr_b = S_static.apply(tr_b_own.reshape(-1, 3)).reshape(tr_b_own.shape)
+        (ia_seeds, ib_seeds), (ra, rb) = seeds, regions
+        m = associate_tracklets(tr_a[ia_seeds], tr_b[ib_seeds], depth_a[ia_seeds],
+                                depth_b_own[ib_seeds] * S_static.scale, ra, rb, p)
+        pa, pb = ia_seeds[m.ia], ib_seeds[m.ib]
+        self._write(ctx, a, b, ia_seeds, ib_seeds, ra, rb, pa, pb, 1, m)  # TODO stride
+        cams = {}
+        for c in (a, b):
+            frames, _, T, _ = read_cameras(ctx.input("predict", f"chunk-{c:05d}", "cameras.parquet"))
+            row = {int(f): j for j, f in enumerate(frames)}
+            cams[c] = T[[row[t] for t in times], :3, 3]
+        w = np.sqrt(conf_a[pa] * conf_b[pb])
+        unit = float(np.median(depth_a[depth_a > 0])) if (depth_a > 0).any() else 1.0
+        r = refine_alignment(S_static, tr_a[pa], tr_b_own[pb], w, ra[m.ia], cams[a], cams[b], mode=p.refine,
+                             lambda_cam=p.lambda_cam, min_matches=p.refine_min_matches,
+                             min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel, margin=p.refine_margin,
+                             unit=unit)
+        self._write_refinement(ctx, reg_level, reg_reason, p.refine, r)
+        return {"enabled": True, "seeds_a": int(len(ia_seeds)), "seeds_b": int(len(ib_seeds)),
+                "matches": int(len(pa)), "refined": bool(r.used), "refine_reason": r.reason}
+
+    def _write(self, ctx, a, b, seeds_a, seeds_b, reg_a, reg_b, pa, pb, stride, m) -> None:
+        n = len(pa)
         write_table(ctx.out / "matches.parquet", make_table("matches", {
-            "pair": np.full(len(pa), ctx.index), "track_a": (a << TRACK_ID_CHUNK_SHIFT) + pa.astype(np.int64),
-            "track_b": (b << TRACK_ID_CHUNK_SHIFT) + pb.astype(np.int64), "cost": cost, "distance_rel": dist}))
-        return {"candidates_a": int(len(cand[0])), "candidates_b": int(len(cand[1])), "matches": int(len(pa))}
+            "pair": np.full(n, ctx.index), "track_a": local_track_id(a, pa), "track_b": local_track_id(b, pb),
+            "pixel_a": pa, "pixel_b": pb, "region_a": np.asarray(reg_a)[m.ia] if m is not None else np.zeros(0),
+            "cost": m.cost if m is not None else np.zeros(0),
+            "traj_rel": m.traj_rel if m is not None else np.zeros(0),
+            "dir_deg": m.dir_deg if m is not None else np.zeros(0)}))
+        na, nb = len(seeds_a), len(seeds_b)
+        write_table(ctx.out / "seeds.parquet", make_table("seeds", {
+            "pair": np.full(na + nb, ctx.index), "side": np.r_[np.zeros(na), np.ones(nb)].astype(np.int8),
+            "chunk": np.r_[np.full(na, a), np.full(nb, b)], "pixel": np.r_[seeds_a, seeds_b].astype(np.int64),
+            "region": np.r_[reg_a, reg_b].astype(np.int32), "grid_stride": np.full(na + nb, stride)}))
+
+    def _write_refinement(self, ctx, reg_level: int, reg_reason: str, mode: str, r: Refinement) -> None:
+        S: Sim3 = r.S_a_b
+        write_table(ctx.out / "refinement.parquet", make_table("refinement", {
+            "pair": [ctx.index], "register_fallback_level": [reg_level], "register_fallback_reason": [reg_reason],
+            "refine": [mode], "used": [bool(r.used)], "reason": [r.reason], "n_matches": [r.n_matches],
+            "n_regions": [r.n_regions], "heldout_static": [r.heldout_static], "heldout_refined": [r.heldout_refined],
+            "scale": [S.scale], "quat_xyzw": S.quat_xyzw[None], "translation": np.asarray(S.t)[None]}))
+
+
+def read_fused_pair(path) -> Sim3:
+    """The S_a_b fuse chains, from a committed refinement.parquet."""
+    t = read_table(path, "refinement")
+    return Sim3.from_quat(column(t, "scale")[0], column(t, "quat_xyzw")[0], column(t, "translation")[0])

@@ -1,9 +1,15 @@
-"""fuse: chain registered chunks into the world frame (the video's first camera) and write the outputs.
+"""fuse: chain the chunks into the world frame (the video's first camera), build global tracks, write outputs.
+
+The chain uses each pair's S_a_b from associate's ``refinement.parquet`` (trajectory-refined where that was
+accepted, else register's). Global tracks: every junction's matches are merged (union-find) into global ids, a
+linked tracklet hands over at the junction frame with the boundary continuity of eq. 8 over a short window,
+unmatched fragments keep their own id (``stages.geometry.continuation``).
 
 Outputs: per-frame camera poses T_world_cam (poses.parquet), chunk-to-world similarities
-(chunk_to_world.parquet), and world.mcap with every frame's point map and confidence in the world frame plus
-Foxglove channels (decimated coloured cloud, camera transforms, confidence image, calibration, source image).
-Dense data streams one chunk at a time, so memory does not grow with the video length.
+(chunk_to_world.parquet), global 3D trajectories (tracks.parquet, sorted by track id), and world.mcap with every
+frame's point map and confidence in the world frame plus Foxglove channels (decimated coloured cloud, camera
+transforms, confidence image, calibration, source image, trajectories and the camera path as line strips, a
+decimated static map). Dense data streams one chunk at a time; only the sparse seed tracklets are kept.
 """
 
 from __future__ import annotations
@@ -21,8 +27,11 @@ from schemas import topics
 from schemas.frames import CAMERA_FRAME, WORLD_FRAME
 from schemas.mcap_io import McapArtifactWriter
 from schemas.tables import make_table, pose_columns, write_table
+from schemas.tables import column, read_table
+from stages.associate import local_track_id, read_fused_pair
+from stages.geometry.continuation import TrackAssembler
 from stages.geometry.fusion import chain_to_world, frame_owner
-from stages.register import read_pair_sim3
+from stages.geometry.sim3 import Sim3
 
 
 class FuseParams(StageParams):
@@ -32,29 +41,47 @@ class FuseParams(StageParams):
     """Points per frame in the Foxglove world cloud (a regular pixel grid)."""
     preview_min_confidence: float = Field(1.0, ge=0)
     """Preview points need at least this confidence (confidences are >= 1, V-DPM style)."""
+    boundary_window: int = Field(4, ge=0)
+    """B: frames around each junction where linked tracks are re-solved for continuity (eq. 8); 0 = hard switch."""
+    lambda_sm: float = Field(1.0, ge=0)
+    """Smoothness weight of eq. 8 against the two chunks' positions."""
+    handover_seed_radius_rel: float = Field(0.05, gt=0)
+    """Dense tracks crossing a junction use a match within this fraction of the point's depth (continuation)."""
+    handover_nn_radius_rel: float = Field(0.1, gt=0)
+    """A crossing dense track ends when no pixel of the next chunk lies within this fraction of its depth."""
+    track_preview: int = Field(400, ge=0)
+    """Most trajectories drawn in world.mcap (the longest); tracks.parquet keeps all."""
+    static_map_points: int = Field(200_000, ge=0)
+    """Most points of the accumulated static map in world.mcap (voxel-decimated)."""
 
 
 class FuseStage(Stage):
     name = "fuse"
-    version = "1"
+    version = "2"
     Params = FuseParams
     upstream = ("chunk", "predict", "register", "associate")
     unit_kind = "video"
     outputs = {"poses": ArtifactSpec("poses.parquet", "parquet", "T_world_cam per frame"),
                "chunk_to_world": ArtifactSpec("chunk_to_world.parquet", "parquet", "S_world_chunk per chunk"),
+               "tracks": ArtifactSpec("tracks.parquet", "parquet", "global 3D trajectories"),
                "world": ArtifactSpec("world.mcap", "mcap", "world point maps, confidences, Foxglove preview")}
 
     def run(self, ctx: StageContext) -> dict:
         from stages.io.pointmaps import preview_indices, read_cameras, read_pointmaps
         from stages.io.source_log import SourceLog
 
-        from stages.predict import chunk_ranges
+        from stages.io.chunks import chunk_ranges
 
         p: FuseParams = ctx.params
         times, frames, ranges = chunk_ranges(ctx)
         K_chunks = len(ranges)
-        S_world = chain_to_world([read_pair_sim3(ctx.input("register", f"pair-{k:05d}", "pair.parquet"))
+        S_world = chain_to_world([read_fused_pair(ctx.input("associate", f"pair-{k:05d}", "refinement.parquet"))
                                   for k in range(K_chunks - 1)])
+        seeds, links, ids = self._seed_graph(ctx, K_chunks)
+        # Only linked tracks blend, so without association nothing does.
+        tracks = TrackAssembler(ranges, p.boundary_window, p.lambda_sm, blend=True)
+        samples: list[dict] = []
+        static_map = VoxelMap(p.static_map_points)
         owner = frame_owner(ranges, len(times), p.frame_source)
         T_world_cam = np.zeros((len(times), 4, 4))
         log = SourceLog(ctx.source.path, ctx.source.image_topic, ctx.source.depth_topic,
@@ -66,8 +93,16 @@ class FuseStage(Stage):
                 unit = f"chunk-{k:05d}"
                 cam_frames, _, T_chunk_cam, K = read_cameras(ctx.input("predict", unit, "cameras.parquet"))
                 row = {int(f): j for j, f in enumerate(cam_frames)}
-                maps = read_pointmaps(ctx.input("predict", unit, "pointmaps.mcap"), {(int(f), int(f)) for f in mine})
-                src = {f.log_time_ns: f for f in log.read_frames(int(times[mine[0]]), int(times[mine[-1]]))}
+                s_k, e_k = ranges[k]
+                maps = read_pointmaps(ctx.input("predict", unit, "pointmaps.mcap"),
+                                      {(int(f), int(f)) for f in mine} | {(s_k, t) for t in range(s_k, e_k + 1)})
+                ref = [maps[(s_k, t)] for t in range(s_k, e_k + 1)]
+                nodes = seeds[k]
+                pos = np.stack([S_world[k].apply(P.reshape(-1, 3)[nodes]) for P, _ in ref], axis=1)
+                conf = np.stack([C.reshape(-1)[nodes] for _, C in ref], axis=1)
+                samples += tracks.add(k, ids[k], pos, conf, links[k - 1] if k else (np.zeros(0, int),) * 2)
+                src = {f.log_time_ns: f for f in log.read_frames(int(times[min(mine[0], s_k)]), int(times[mine[-1]]))}
+                static_map.add_chunk(S_world[k], ref, src.get(int(times[s_k])))
                 for f in mine:
                     j, lt = row[int(f)], int(times[f])
                     T_world_cam[f] = S_world[k].apply_to_pose(T_chunk_cam[j])
@@ -89,11 +124,112 @@ class FuseStage(Stage):
                     ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
                     w.protobuf(topics.WORLD_IMAGE, fx.compressed_image(jpg.tobytes(), "jpeg", CAMERA_FRAME, lt), lt)
                 ctx.progress.advance()
+            samples += tracks.finish()
+            table = track_table(samples, times, seeds_dynamic=True)
+            self._write_scene(w, table, T_world_cam, static_map, int(times[0]), p.track_preview)
         ctx.progress.finish()
+        write_table(ctx.out / "tracks.parquet", table)
         write_table(ctx.out / "poses.parquet", make_table("poses", {
             "frame": frames, "log_time_ns": times, "chunk": owner, **pose_columns(T_world_cam)}))
         Ms = np.stack([S.as_matrix() for S in S_world])
         write_table(ctx.out / "chunk_to_world.parquet", make_table("chunk_to_world", {
             "chunk": np.arange(K_chunks), "scale": [S.scale for S in S_world],
             "quat_xyzw": np.stack([S.quat_xyzw for S in S_world]), "translation": Ms[:, :3, 3]}))
-        return {"frames": int(len(times)), "chunks": K_chunks}
+        n_tracks = len(np.unique(column(table, "track_id")))
+        return {"frames": int(len(times)), "chunks": K_chunks, "tracks": int(n_tracks),
+                "links": int(sum(len(a) for a, _ in links))}
+
+    def _seed_graph(self, ctx: StageContext, K: int):
+        """Per chunk: seed pixels (its reference frame's), their global ids, and per junction the matched rows."""
+        from stages.geometry.continuation import global_track_ids
+
+        per_chunk: list[set] = [set() for _ in range(K)]
+        matches = []
+        for k in range(K - 1):
+            sd = read_table(ctx.input("associate", f"pair-{k:05d}", "seeds.parquet"), "seeds")
+            for c, px in zip(column(sd, "chunk").astype(int), column(sd, "pixel").astype(np.int64)):
+                per_chunk[c].add(int(px))
+            m = read_table(ctx.input("associate", f"pair-{k:05d}", "matches.parquet"), "matches")
+            matches.append((column(m, "pixel_a").astype(np.int64), column(m, "pixel_b").astype(np.int64)))
+        seeds = [np.array(sorted(s), dtype=np.int64) for s in per_chunk]
+        local = [local_track_id(k, seeds[k]) for k in range(K)]
+        all_nodes = np.concatenate(local) if K else np.zeros(0, np.int64)
+        g = global_track_ids(all_nodes, [(local_track_id(k, a), local_track_id(k + 1, b))
+                                         for k, (a, b) in enumerate(matches)])
+        bounds = np.cumsum([0] + [len(x) for x in local])
+        ids = [g[bounds[k]:bounds[k + 1]] for k in range(K)]
+        links = [(np.searchsorted(seeds[k], a), np.searchsorted(seeds[k + 1], b)) for k, (a, b) in enumerate(matches)]
+        return seeds, links, ids
+
+    def _write_scene(self, w, table, T_world_cam: np.ndarray, static_map: "VoxelMap", lt0: int,
+                     max_tracks: int) -> None:
+        """Trajectories (the longest ``max_tracks``) and the camera path as line strips, the static map cloud."""
+        tid, xyz = column(table, "track_id"), column(table, "xyz_world")
+        starts = np.flatnonzero(np.r_[True, tid[1:] != tid[:-1]]) if len(tid) else np.zeros(0, int)
+        ends = np.r_[starts[1:], len(tid)]
+        longest = np.argsort(starts - ends, kind="stable")[:max_tracks]
+        strips = [xyz[starts[i]:ends[i]] for i in longest if ends[i] - starts[i] >= 2]
+        keep = [int(tid[starts[i]]) for i in longest if ends[i] - starts[i] >= 2]
+        w.protobuf(topics.WORLD_TRACKS, fx.line_strips(strips, [f"track-{t}" for t in keep],
+                                                       [fx.id_colour(t) for t in keep], WORLD_FRAME, lt0), lt0)
+        w.protobuf(topics.WORLD_CAMERA_PATH, fx.line_strips([T_world_cam[:, :3, 3]], ["camera"], [(1.0, 1.0, 1.0)],
+                                                            WORLD_FRAME, lt0, 3.0), lt0)
+        pts, rgb = static_map.points()
+        w.protobuf(topics.WORLD_STATIC_MAP, fx.point_cloud(pts, rgb, WORLD_FRAME, lt0), lt0)
+
+
+def read_chunk_to_world(path) -> list[Sim3]:
+    """S_world_chunk of every chunk from a committed chunk_to_world.parquet."""
+    t = read_table(path, "chunk_to_world")
+    return [Sim3.from_quat(s, q, x) for s, q, x in zip(column(t, "scale"), column(t, "quat_xyzw"),
+                                                       column(t, "translation"))]
+
+
+def track_table(samples: list[dict], times: np.ndarray, seeds_dynamic: bool):
+    """The tracks table from assembled samples, sorted by (track_id, frame) so one track is one contiguous run."""
+    cols = {k: np.concatenate([s[k] for s in samples]) if samples else np.zeros((0, 3) if k == "xyz_world" else 0)
+            for k in ("track_id", "frame", "xyz_world", "confidence", "chunk")}
+    order = np.lexsort((cols["frame"], cols["track_id"]))
+    cols = {k: v[order] for k, v in cols.items()}
+    frames = cols["frame"].astype(np.int64)
+    return make_table("tracks", {**cols, "log_time_ns": times[frames] if len(frames) else np.zeros(0, np.int64),
+                                 "dynamic": np.full(len(frames), seeds_dynamic)})
+
+
+class VoxelMap:
+    """Accumulated static points of every chunk's reference frame, one point per voxel, at most ``limit``."""
+
+    STATIC_REL = 0.01
+    """A reference pixel is static when its track moves less than this fraction of its depth over the chunk."""
+
+    def __init__(self, limit: int):
+        self.limit, self.voxel = limit, None
+        self._pts: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    def add_chunk(self, S_world, ref: list, frame) -> None:
+        if self.limit == 0 or len(self._pts) >= self.limit:
+            return
+        P0, C0 = ref[0]
+        pts0 = P0.reshape(-1, 3).astype(np.float64)
+        depth = np.maximum(pts0[:, 2], 1e-9)
+        moved = np.max([np.linalg.norm(P.reshape(-1, 3) - pts0, axis=1) for P, _ in ref], axis=0)
+        conf = C0.reshape(-1)
+        ok = np.isfinite(pts0).all(axis=1) & (moved < self.STATIC_REL * depth) & (conf >= np.median(conf))
+        world = S_world.apply(pts0[ok])
+        if self.voxel is None:
+            self.voxel = 0.01 * float(np.median(S_world.scale * depth[ok])) if ok.any() else 1.0
+        rgb = (frame.rgb.reshape(-1, 3)[ok] if frame is not None else np.full((int(ok.sum()), 3), 200, np.uint8))
+        keys = np.floor(world / self.voxel).astype(np.int64)
+        _, first = np.unique(keys, axis=0, return_index=True)
+        for i in first:
+            key = tuple(keys[i])
+            if key not in self._pts:
+                self._pts[key] = (world[i], rgb[i])
+                if len(self._pts) >= self.limit:
+                    break
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        if not self._pts:
+            return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        v = list(self._pts.values())
+        return np.stack([p for p, _ in v]), np.stack([c for _, c in v]).astype(np.uint8)

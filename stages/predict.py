@@ -5,12 +5,13 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
+from pydantic import Field
 
 from pipeline.errors import InputError
 from pipeline.params import StageParams
 from pipeline.stage import ArtifactSpec, Resources, Stage, StageContext
 from schemas.pairs import required_pairs
-from schemas.tables import column, read_table
+from stages.io.chunks import chunk_ranges
 from stages.predictors.oracle import OracleParams
 from stages.predictors.rgbd_flow import RgbdFlowParams
 from stages.predictors.torch_model import TorchParams
@@ -32,6 +33,9 @@ class PredictParams(StageParams):
     """Params of the V-DPM adapter (used when predictor=vdpm)."""
     preview_points: int = 4000
     """Points per frame in the Foxglove preview cloud of pointmaps.mcap."""
+    track_every: int = Field(5, ge=0)
+    """Every this many video frames, the frame's dense tracks P_f(t) to the chunk's end are stored (the dense
+    tracking snippets start there, as in the paper's protocol); 0 stores only the reference row."""
 
     @property
     def selected(self) -> StageParams:
@@ -40,7 +44,7 @@ class PredictParams(StageParams):
     def hashed(self) -> dict[str, Any]:
         # Only the selected predictor's params change results (its hashed() may hash weights by content).
         return {"predictor": self.predictor, self.predictor: self.selected.hashed(),
-                "preview_points": self.preview_points}
+                "preview_points": self.preview_points, "track_every": self.track_every}
 
 
 _PREDICTORS: dict[str, Any] = {}
@@ -88,14 +92,6 @@ def predictor_requirements(params: PredictParams, source) -> str | None:
     return None
 
 
-def chunk_ranges(ctx: StageContext) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
-    """frame log times (N,), and the inclusive frame range of every chunk."""
-    frames = read_table(ctx.input("chunk", "video", "frames.parquet"), "frames")
-    chunks = read_table(ctx.input("chunk", "video", "chunks.parquet"), "chunks")
-    ranges = [(int(s), int(e)) for s, e in zip(column(chunks, "start_frame"), column(chunks, "end_frame"))]
-    return column(frames, "log_time_ns").astype(np.int64), column(frames, "frame").astype(int), ranges
-
-
 class PredictStage(Stage):
     name = "predict"
     version = "1"
@@ -129,7 +125,7 @@ class PredictStage(Stage):
                            K=None if any(K_ is None for K_ in Ks) else np.stack(Ks), source_path=ctx.source.path,
                            log_id=ctx.source.sha256)
         pairs = required_pairs(ranges[k], ranges[k - 1] if k > 0 else None,
-                               ranges[k + 1] if k + 1 < len(ranges) else None)
+                               ranges[k + 1] if k + 1 < len(ranges) else None, p.track_every)
         pred = make_predictor(p, ctx.runtime.device).predict(chunk, pairs)
         validate_prediction(pred, chunk, pairs, p.predictor)
         write_prediction(ctx.out / "pointmaps.mcap", ctx.out / "cameras.parquet", chunk, pred, pairs,

@@ -50,7 +50,7 @@ class RegisterStage(Stage):
 
     def run(self, ctx: StageContext) -> dict:
         from stages.io.pointmaps import read_cameras, read_pointmaps
-        from stages.predict import chunk_ranges
+        from stages.io.chunks import chunk_ranges
 
         times, _, ranges = chunk_ranges(ctx)
         a, b = ctx.index, ctx.index + 1

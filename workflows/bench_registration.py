@@ -47,13 +47,11 @@ def run_benchmark(out: Path, frames: int = 300, seeds: list[int] = (0, 1, 2), wi
             if not log.exists():
                 synthesize(str(log), scene, frames, seed, width, height)
             run_dir = out / f"run-{log.stem}"
-            tracking = None  # predict is shared by the methods, so is its tracking EPE
             for method in methods:
                 sets = VARIANT_SETS.get(method, [f"register.method={method}"])
                 rs = local.setup(log, run_dir, None, [*overrides, *sets])
                 local.run(rs, Runtime(progress="off"), echo=quiet)
-                m = evaluate_run(run_dir, tracking=tracking)
-                tracking = {k: v for k, v in m.items() if k.startswith("tracking_")}
+                m = evaluate_run(run_dir, tracking=False)
                 levels = _fallback_levels(run_dir)
                 results.setdefault(scene, {}).setdefault(method, []).append(
                     {**{k: m[k] for k in METRICS}, "seed": seed, "fallback_levels": levels})

@@ -32,17 +32,15 @@ def boundary_jump(run_dir: str | Path) -> float:
 
     Needs no ground truth; in world units (the first chunk's arbitrary scale).
     """
-    from stages.geometry.fusion import chain_to_world
+    from stages.fuse import read_chunk_to_world
     from stages.io.pointmaps import read_cameras
-    from stages.register import read_pair_sim3
 
     store = RunStore(run_dir)
     chunks = read_table(store.output("chunk", "video", "chunks.parquet"), "chunks")
     n = len(chunks)
     if n < 2:
         return 0.0
-    S_world = chain_to_world([read_pair_sim3(store.output("register", f"pair-{k:05d}", "pair.parquet"))
-                              for k in range(n - 1)])
+    S_world = read_chunk_to_world(store.output("fuse", "video", "chunk_to_world.parquet"))
     placed = []
     for k in range(n):
         frames, _, T, _ = read_cameras(store.output("predict", f"chunk-{k:05d}", "cameras.parquet"))
@@ -52,45 +50,11 @@ def boundary_jump(run_dir: str | Path) -> float:
     return float(np.mean(jumps))
 
 
-TRACKING_SNIPPET = 10
-"""Frames per dense-tracking snippet (the paper's and V-DPM's 10-frame tracking EPE)."""
-
-
-def tracking_metrics(run_dir: str | Path, source: str, median_scale: bool) -> dict[str, float]:
-    """Dense tracking EPE of every chunk's reference-frame tracks P_s(t), t = s..s+9, against the log's scene
-    ground truth (``longdpm synth`` logs), pooled over pixels; see ``stages.geometry.tracking_metrics``. Chunks
-    shorter than a snippet are skipped (their tracks are shorter, not comparable); none left: no metrics."""
-    from stages.geometry.rest_pose import points_at_time
-    from stages.geometry.tracking_metrics import TrackingError, chunk_tracking_error
-    from stages.io.ground_truth import read_gt_frames
-    from stages.io.pointmaps import read_pointmaps
-
-    store = RunStore(run_dir)
-    chunks = read_table(store.output("chunk", "video", "chunks.parquet"), "chunks")
-    times = column(read_table(store.output("chunk", "video", "frames.parquet"), "frames"), "log_time_ns")
-    total = TrackingError(0.0, 0, 0.0, 0, 0.0, 0.0)
-    for k, (s, e) in enumerate(zip(column(chunks, "start_frame"), column(chunks, "end_frame"))):
-        if int(e) - int(s) + 1 < TRACKING_SNIPPET:
-            continue
-        targets = list(range(int(s), int(s) + TRACKING_SNIPPET))
-        maps = read_pointmaps(store.output("predict", f"chunk-{k:05d}", "pointmaps.mcap"), {(int(s), t) for t in targets})
-        gt = read_gt_frames(source, int(times[targets[0]]), int(times[targets[-1]]))
-        if len(gt) != len(targets) or len(maps) != len(targets):
-            raise InputError(f"{run_dir}: chunk {k} has {len(maps)} reference tracks and {len(gt)} ground-truth "
-                             f"frames for {len(targets)} targets; rerun predict")
-        T_cam_world = np.linalg.inv(gt[0].T_world_cam)
-        gt_tracks = np.stack([points_at_time(gt[0].rest_xyz, gt[0].object_id, g.world_from_rest)
-                              @ T_cam_world[:3, :3].T + T_cam_world[:3, 3] for g in gt])
-        pred_tracks = np.stack([maps[(int(s), t)][0] for t in targets])
-        dynamic = np.isin(gt[0].object_id, sorted(gt[0].dynamic_ids))
-        total = total + chunk_tracking_error(pred_tracks, gt_tracks, dynamic, gt[0].depth_m, median_scale)
-    return total.metrics() if total.n_all else {}
-
-
-def evaluate_run(run_dir: str | Path, align: str = "sim3", tracking: dict | None = None) -> dict:
+def evaluate_run(run_dir: str | Path, align: str = "sim3", tracking: bool = True) -> dict:
     """Metrics of a run against its log's /gt/ poses; writes eval/metrics.json and eval/trajectory.png
-    (eval/metrics_se3.json and eval/trajectory_se3.png for ``align="se3"``). ``tracking``: the tracking EPE
-    metrics of :func:`tracking_metrics` when the caller has them already (they depend on predict only)."""
+    (eval/metrics_se3.json and eval/trajectory_se3.png for ``align="se3"``). On logs with scene ground truth
+    (``longdpm synth``) and ``tracking``, the dense tracking and association metrics of
+    ``workflows.tracking_eval`` too (each snippet is Sim(3)-fitted on its first frame, whatever ``align``)."""
     from stages.eval.plot import plot_trajectory_topdown
     from stages.geometry.trajectory_metrics import evaluate_poses
     from stages.io.ground_truth import has_ground_truth, has_scene_ground_truth, read_gt_poses
@@ -110,9 +74,10 @@ def evaluate_run(run_dir: str | Path, align: str = "sim3", tracking: dict | None
     jump = boundary_jump(run_dir)
     metrics["boundary_jump_world"] = jump
     metrics["boundary_jump"] = jump * float(ev.alignment.scale)  # in ground-truth units (metres)
-    if has_scene_ground_truth(source):  # per-pixel ground truth: dense tracking EPE too (median-scaled unless se3)
-        metrics.update(tracking if tracking is not None else
-                       tracking_metrics(run_dir, source, median_scale=align != "se3"))
+    if tracking and has_scene_ground_truth(source):
+        from workflows.tracking_eval import tracking_metrics
+
+        metrics.update(tracking_metrics(run_dir, source))
     out = store.root / "eval"
     out.mkdir(parents=True, exist_ok=True)
     suffix = "" if align == "sim3" else f"_{align}"  # the default alignment keeps the plain names
@@ -139,7 +104,11 @@ def evaluate_tum_files(gt_path: str | Path, est_path: str | Path, align: str = "
 def format_metrics(m: dict) -> str:
     rows = [("ATE (RMSE)", "ate"), ("RPE trans (RMSE)", "rpe_trans"), ("RPE rot (deg, RMSE)", "rpe_rot_deg"),
             ("boundary jump", "boundary_jump"), ("tracking EPE (10 frames)", "tracking_epe"),
-            ("  on moving pixels", "tracking_epe_dynamic"), ("  if nothing moved", "tracking_epe_no_motion"),
+            ("  on moving pixels", "tracking_epe_dynamic"), ("  across a boundary", "tracking_epe_cross"),
+            ("  within a chunk", "tracking_epe_within"), ("  if nothing moved", "tracking_epe_no_motion"),
+            ("long-range EPE", "long_range_epe"), ("id continuity", "id_continuity"),
+            ("id switch rate", "id_switch_rate"), ("assoc precision", "assoc_precision"),
+            ("assoc recall", "assoc_recall"),
             ("matched poses", "matched"), ("alignment scale", "scale")]
     lines = [f"{label:<26}{m[key]:.6g}" for label, key in rows if key in m]
     if "report" in m:

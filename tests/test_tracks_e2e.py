@@ -1,0 +1,115 @@
+"""The 4D result end to end on tiny synthetic logs: exact when the predictor is, global tracks in Parquet and
+Foxglove, association that matters, and a dense-tracking metric that crosses chunk boundaries."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from pipeline.cli import main
+from schemas import topics
+from schemas.tables import column, read_table
+
+ZERO = ["pose_rot_deg", "pose_trans_rel", "camera_rot_deg", "camera_trans_rel", "camera_dynamic_gain", "iid_std",
+        "field_std", "scale_drift", "boundary_std", "dynamic_std", "dynamic_offset_rel", "dynamic_rot_deg",
+        "temporal_jitter", "focal_error"]
+ZERO_SETS = [a for k in ZERO for a in ("--set", f"predict.oracle.{k}=0")]
+
+
+def run(log, run_dir, *sets) -> None:
+    assert main(["run", str(log), "--out", str(run_dir), "--progress", "off", *map(str, sets)]) == 0
+
+
+def evaluate(run_dir, capsys) -> dict:
+    capsys.readouterr()
+    assert main(["eval", str(run_dir), "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+@pytest.fixture(scope="module")
+def exact_run(tiny_logs, tmp_path_factory):
+    log = tiny_logs("kubric")
+    run_dir = tmp_path_factory.mktemp("exact") / "run"
+    run(log, run_dir, *ZERO_SETS)
+    return log, run_dir
+
+
+def mean_footprint(log) -> float:
+    """Mean pixel footprint (depth / fx) over the log's frames: the scale of the dense rule's floor."""
+    from stages.io.ground_truth import read_gt_frames
+
+    gt = read_gt_frames(str(log), 0, 2**62)
+    return float(np.mean([np.median(g.depth_m) / g.K[0, 0] for g in gt]))
+
+
+def test_error_free_predictor_gives_exact_poses_and_tracks_and_the_crossing_floor(exact_run, capsys):
+    log, run_dir = exact_run
+    m = evaluate(run_dir, capsys)
+    assert m["ate"] < 1e-6 and m["tracking_epe_within"] < 1e-6 and m["tracking_epe_within_dynamic"] < 1e-6
+    # The floor of a hand-over: the nearest sample of the next chunk's first frame, about half a pixel
+    # footprint from the true point for points visible there (docs/metrics.md).
+    foot = mean_footprint(log)
+    assert 0 < m["tracking_epe_cross"] <= foot, (m["tracking_epe_cross"], foot)
+    assert m["tracking_epe_cross_points"] > 0 and m["tracking_epe_no_motion_dynamic"] > 10 * m["tracking_epe_cross"]
+    assert m["assoc_precision"] >= 0.95 and m["assoc_recall"] >= 0.7
+    assert m["continued_by_association"] > 0 and m["ended"] < 0.05
+
+
+def test_shuffled_matches_at_one_junction_raise_the_crossing_error(exact_run, tmp_path, capsys):
+    _, run_dir = exact_run
+    good = evaluate(run_dir, capsys)
+    copy = tmp_path / "shuffled"
+    shutil.copytree(run_dir, copy)
+    path = copy / "associate" / "pair-00000" / "matches.parquet"
+    t = pq.read_table(path)
+    pixel_b = t.column("pixel_b").to_numpy().copy()
+    np.random.default_rng(0).shuffle(pixel_b)
+    t = t.set_column(t.schema.get_field_index("pixel_b"), "pixel_b", [pixel_b])
+    pq.write_table(t, path)
+    bad = evaluate(copy, capsys)
+    assert bad["tracking_epe_cross_dynamic"] > 1.5 * good["tracking_epe_cross_dynamic"]
+    assert bad["tracking_epe_within"] == pytest.approx(good["tracking_epe_within"])
+    assert bad["assoc_precision"] < 0.5
+
+
+def test_global_tracks_span_junctions_and_open_in_foxglove(exact_run):
+    from mcap_protobuf.decoder import DecoderFactory
+    from mcap.reader import make_reader
+
+    _, run_dir = exact_run
+    t = read_table(run_dir / "fuse" / "video" / "tracks.parquet", "tracks")
+    tid, frame, chunk = column(t, "track_id"), column(t, "frame"), column(t, "chunk")
+    assert np.all(np.diff(tid) >= 0) and len(tid) > 0  # one track is one contiguous run
+    same = tid[1:] == tid[:-1]
+    assert np.all(np.diff(frame)[same] == 1)             # no repeated or missing frame inside a track
+    spans = {i: len(np.unique(chunk[tid == i])) for i in np.unique(tid)}
+    assert max(spans.values()) == 3                       # some identity survives both boundaries
+    assert np.isfinite(column(t, "xyz_world")).all()
+    with open(run_dir / "fuse" / "video" / "world.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        seen = {}
+        for _, channel, _, msg in reader.iter_decoded_messages(
+                topics=[topics.WORLD_TRACKS, topics.WORLD_CAMERA_PATH, topics.WORLD_STATIC_MAP]):
+            seen[channel.topic] = msg
+    assert len(seen[topics.WORLD_TRACKS].entities) > 0
+    assert all(e.lines[0].type == 0 and len(e.lines[0].points) >= 2 for e in seen[topics.WORLD_TRACKS].entities)
+    assert len(seen[topics.WORLD_CAMERA_PATH].entities[0].lines[0].points) == 40
+    assert len(seen[topics.WORLD_STATIC_MAP].data) > 0
+
+
+def test_association_params_reach_the_fused_result(tiny_logs, tmp_path):
+    log = tiny_logs("kubric")
+    on, off = tmp_path / "on", tmp_path / "off"
+    run(log, on)
+    shutil.copytree(on, off)
+    run(log, off, "--set", "associate.enabled=false")
+    t_on, t_off = (read_table(d / "fuse" / "video" / "tracks.parquet", "tracks") for d in (on, off))
+    tid, chunk = column(t_on, "track_id"), column(t_on, "chunk")
+    assert max(len(np.unique(chunk[tid == i])) for i in np.unique(tid)) > 1
+    assert len(t_off) == 0  # without association there are no tracklets to link
+    ref = read_table(off / "associate" / "pair-00000" / "refinement.parquet", "refinement")
+    assert column(ref, "reason")[0].startswith("associate.enabled=false")
