@@ -13,6 +13,7 @@ from typing import Literal
 
 import numpy as np
 from pydantic import Field
+from scipy.spatial import cKDTree
 
 from pipeline.stage import ArtifactSpec, Stage, StageContext
 from schemas.pairs import overlap
@@ -33,6 +34,21 @@ def local_track_id(chunk: int, pixel: np.ndarray) -> np.ndarray:
 class AssociateParams(AssociationParams):
     enabled: bool = True
     """false: no association, no refinement, no boundary continuity (the overlap-abstraction variant)."""
+    ray_noise_ratio: float = Field(3.0, ge=1)
+    """kappa: predicted points err mostly along their viewing ray (depth), so tracklets are compared where a
+    distance along the ray from chunk a's first camera counts 1/kappa of the same distance across it (1: plain
+    Euclidean)."""
+    min_region_share: float = Field(0.002, ge=0, lt=1)
+    """Moving regions (8-connected moving pixels) smaller than this share of the image seed nothing: a moving
+    object covers a blob, tracking noise on a static scene scattered specks."""
+    compensate: bool = False
+    """Also run association's own per-region ICP compensation (after the shared-frame prior it lowered precision
+    on the tuning logs, kubric/odyssey seed 100)."""
+    shared_frame_prior: bool = True
+    """Estimate each moving region's misplacement between the chunks through the overlap's first frame, which both
+    chunks predict: chunk a's own map of that frame links a's tracklets to its pixels, which are b's reference
+    pixels (a nearest neighbour inside one chunk, so the chunk's object errors cancel); the local median offset
+    then moves a's tracklets before gating."""
     refine: Literal["none", "se3", "sim3"] = "se3"
     """Refinement of S_a_b on the matches (eq. 5-7): se3 keeps the static fit's scale, sim3 refits it."""
     lambda_cam: float = Field(0.1, ge=0)
@@ -45,6 +61,57 @@ class AssociateParams(AssociationParams):
     """Cauchy kernel width of the refinement's robust weights, relative to chunk a's median depth."""
     refine_margin: float = Field(0.1, ge=0, lt=1)
     """The held-out residual must fall by at least this fraction for the refinement to be used."""
+    refine_static_tolerance: float = Field(0.2, ge=0)
+    """...and the static residual of the overlap's first frame (its still pixels as both chunks predict them, which
+    the refinement does not fit) may grow by at most this fraction: several objects misplaced alike would
+    otherwise pass the held-out test while pulling the whole chunk off the static world."""
+
+
+def ray_compress(x: np.ndarray, ref: float, kappa: float) -> np.ndarray:
+    """Map points (..., 3) around the origin so that distances along the ray shrink by ``kappa`` against lateral ones.
+
+    x' = x (ref / |x|)^(1 - 1/kappa): the range rho becomes ref^(1-1/kappa) rho^(1/kappa), so at every range the
+    radial scale is 1/kappa of the lateral scale; lateral distances at range ref are unchanged.
+    """
+    rho = np.linalg.norm(x, axis=-1, keepdims=True)
+    return x * (ref / np.maximum(rho, 1e-12)) ** (1.0 - 1.0 / kappa)
+
+
+PRIOR_NEIGHBOURS = 12
+"""Seeds whose offsets are pooled (median) into each seed's shared-frame prior: a local, robust estimate."""
+
+
+def shared_frame_offsets(x_a: np.ndarray, shared_in_a: np.ndarray, shared_in_b: np.ndarray, squash) -> np.ndarray:
+    """(n, 3) local misplacement of chunk b against chunk a at the overlap's first frame h, per a-seed.
+
+    :param x_a: (n, 3) a's seed tracklets at h (a's frame).
+    :param shared_in_a: (P, 3) chunk a's own map of frame h, P^a_h(h); ``shared_in_b``: (P, 3) chunk b's map of
+        the same pixels (b's reference frame is h), mapped into a's frame.
+    The nearest pixel of P^a_h(h) to each seed is found inside chunk a (compared in ``squash``-ed coordinates,
+    where one chunk's object errors cancel); that pixel's position in chunk b minus its position in chunk a is the
+    seed's offset, and each seed takes the median offset of its PRIOR_NEIGHBOURS nearest seeds (a moving object
+    is misplaced rigidly, so its offset field is smooth, while per-pixel depth noise is not).
+    """
+    ok = np.isfinite(shared_in_a).all(axis=1) & np.isfinite(shared_in_b).all(axis=1)
+    if not ok.any() or len(x_a) == 0:
+        return np.zeros_like(x_a)
+    idx = np.flatnonzero(ok)
+    z = squash(x_a)
+    _, j = cKDTree(squash(shared_in_a[idx])).query(z, k=1)
+    delta = shared_in_b[idx[j]] - shared_in_a[idx[j]]
+    k = min(PRIOR_NEIGHBOURS, len(x_a))
+    _, nb = cKDTree(z).query(z, k=k)
+    return np.median(delta[np.asarray(nb).reshape(len(x_a), k)], axis=1)
+
+
+def blob_area(mask: np.ndarray) -> np.ndarray:
+    """(H*W,) pixel count of the 8-connected component of ``mask`` (H, W) each pixel lies in (0 off the mask)."""
+    import cv2
+
+    _, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    area = stats[:, cv2.CC_STAT_AREA].copy()
+    area[0] = 0
+    return area[lab.reshape(-1)]
 
 
 def _own_depth(points_ref: np.ndarray) -> np.ndarray:
@@ -84,7 +151,7 @@ class AssociateStage(Stage):
             return {"enabled": False, "matches": 0, "refined": False}
         sa, sb = ranges[a][0], ranges[b][0]
         maps_a = read_pointmaps(ctx.input("predict", f"chunk-{a:05d}", "pointmaps.mcap"),
-                                {(sa, t) for t in [sa, *times]})
+                                {(sa, t) for t in [sa, *times]} | {(sb, sb)})
         maps_b = read_pointmaps(ctx.input("predict", f"chunk-{b:05d}", "pointmaps.mcap"), {(sb, t) for t in times})
         H, W = maps_a[(sa, sa)][1].shape
         tr_a = np.stack([maps_a[(sa, t)][0].reshape(-1, 3) for t in times], axis=1).astype(np.float64)
@@ -92,21 +159,35 @@ class AssociateStage(Stage):
         conf_a = np.stack([maps_a[(sa, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
         conf_b = np.stack([maps_b[(sb, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
         depth_a, depth_b_own = _own_depth(maps_a[(sa, sa)][0]), _own_depth(maps_b[(sb, sb)][0])
-        seeds, regions = [], []
+        seeds, regions, moving = [], [], []
         for tr, conf, depth in ((tr_a, conf_a, depth_a), (tr_b_own, conf_b, depth_b_own)):
             valid = np.isfinite(tr).all(axis=(1, 2)) & np.isfinite(conf).all(axis=1) & (depth > 0)
             disp = np.linalg.norm(tr - tr[:, :1], axis=2).max(axis=1)
             disp_rel = np.where(valid, disp / np.where(depth > 0, depth, 1.0), 0.0)
             idx, reg_lab = seed_tracklets(conf.mean(axis=1).reshape(H, W), disp_rel.reshape(H, W),
                                           valid.reshape(H, W), p)
+            keep = blob_area(disp_rel.reshape(H, W) > p.min_displacement_rel)[idx] >= p.min_region_share * H * W
+            idx, reg_lab = idx[keep], reg_lab[keep]
             seeds.append(idx)
             regions.append(reg_lab)
+            moving.append(np.flatnonzero(disp_rel > p.min_displacement_rel))
         tr_b = S_static.apply(tr_b_own.reshape(-1, 3)).reshape(tr_b_own.shape)
         (ia_seeds, ib_seeds), (ra, rb) = seeds, regions
-        m = associate_tracklets(tr_a[ia_seeds], tr_b[ib_seeds], depth_a[ia_seeds],
-                                depth_b_own[ib_seeds] * S_static.scale, ra, rb, p)
+        # Compare in ray-compressed coordinates (chunk a's frame is its first camera, the rays' origin).
+        ref = float(np.median(np.linalg.norm(tr_a[ia_seeds, 0], axis=1))) if len(ia_seeds) else 1.0
+        squash = lambda x: ray_compress(x, ref, p.ray_noise_ratio)  # noqa: E731
+        d_a = depth_a[ia_seeds]
+        d_b = depth_b_own[ib_seeds] * S_static.scale
+        tr_a_seeds = tr_a[ia_seeds]
+        if p.shared_frame_prior and len(ia_seeds):
+            tr_a_seeds = tr_a_seeds + shared_frame_offsets(tr_a_seeds[:, 0], maps_a[(sb, sb)][0].reshape(-1, 3),
+                                                           tr_b[:, 0], squash)[:, None]
+        m = associate_tracklets(squash(tr_a_seeds), squash(tr_b[ib_seeds]),
+                                d_a * (ref / np.maximum(d_a, 1e-12)) ** (1 - 1 / p.ray_noise_ratio),
+                                d_b * (ref / np.maximum(d_b, 1e-12)) ** (1 - 1 / p.ray_noise_ratio), ra, rb, p)
         pa, pb = ia_seeds[m.ia], ib_seeds[m.ib]
-        self._write(ctx, a, b, ia_seeds, ib_seeds, ra, rb, pa, pb, 1, m)  # TODO stride
+        self._write(ctx, a, b, ia_seeds, ib_seeds, ra, rb, pa, pb,
+                    seed_stride(max(len(moving[0]), len(moving[1])), p.max_seeds), m)
         cams = {}
         for c in (a, b):
             frames, _, T, _ = read_cameras(ctx.input("predict", f"chunk-{c:05d}", "cameras.parquet"))
@@ -118,9 +199,29 @@ class AssociateStage(Stage):
                              lambda_cam=p.lambda_cam, min_matches=p.refine_min_matches,
                              min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel, margin=p.refine_margin,
                              unit=unit)
+        if r.used:
+            r = self._static_guard(r, S_static, maps_a[(sb, sb)][0].reshape(-1, 3), tr_b_own[:, 0], moving[1],
+                                   unit, p.refine_static_tolerance)
         self._write_refinement(ctx, reg_level, reg_reason, p.refine, r)
         return {"enabled": True, "seeds_a": int(len(ia_seeds)), "seeds_b": int(len(ib_seeds)),
                 "matches": int(len(pa)), "refined": bool(r.used), "refine_reason": r.reason}
+
+    @staticmethod
+    def _static_guard(r: Refinement, S_static: Sim3, shared_in_a: np.ndarray, shared_in_b_own: np.ndarray,
+                      moving_b: np.ndarray, unit: float, tolerance: float) -> Refinement:
+        """Keep the static transform when the refined one misplaces the still pixels of the shared frame."""
+        still = np.isfinite(shared_in_a).all(axis=1) & np.isfinite(shared_in_b_own).all(axis=1)
+        still[moving_b] = False
+        if still.sum() < 3:
+            return r
+        xa, xb = shared_in_a[still].astype(np.float64), shared_in_b_own[still].astype(np.float64)
+        before = float(np.median(np.linalg.norm(S_static.apply(xb) - xa, axis=1))) / unit
+        after = float(np.median(np.linalg.norm(r.S_a_b.apply(xb) - xa, axis=1))) / unit
+        if after <= (1.0 + tolerance) * before:
+            return r
+        return Refinement(S_static, False, f"kept static: {r.reason}, but the shared frame's still pixels moved "
+                          f"{before:.4f} -> {after:.4f} (> 1 + refine_static_tolerance {tolerance})",
+                          r.n_matches, r.n_regions, r.heldout_static, r.heldout_refined)
 
     def _write(self, ctx, a, b, seeds_a, seeds_b, reg_a, reg_b, pa, pb, stride, m) -> None:
         n = len(pa)

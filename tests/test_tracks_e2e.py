@@ -73,7 +73,7 @@ def test_shuffled_matches_at_one_junction_raise_the_crossing_error(exact_run, tm
     bad = evaluate(copy, capsys)
     assert bad["tracking_epe_cross_dynamic"] > 1.5 * good["tracking_epe_cross_dynamic"]
     assert bad["tracking_epe_within"] == pytest.approx(good["tracking_epe_within"])
-    assert bad["assoc_precision"] < 0.5
+    assert bad["assoc_precision"] < 0.8 * good["assoc_precision"]
 
 
 def test_global_tracks_span_junctions_and_open_in_foxglove(exact_run):

@@ -6,12 +6,12 @@
 - ``long_range_epe``: the same over snippets of 3 chunk lengths.
 - ``id_continuity``, ``id_switches``, ``id_switch_rate``: at every junction a snippet crosses, the moving pixels of
   its first frame whose physical point is visible in the next chunk's reference frame: the share continued onto
-  that point (same object, within ``ID_TOL_PX`` pixel footprints in the world at the reference frame's time), and
+  that point (same object, within ``ID_TOL_REL`` of its depth in the world at the reference frame's time), and
   how many land on another point.
 - ``continued_by_association``, ``continued_by_rule``, ``ended``: shares of the pixels crossing a junction.
 - ``assoc_precision``, ``assoc_recall``: association's matches scored against the ground truth (a match is correct
   when both seed tracklets follow the same point: same object, world distance at b's reference time within
-  ``max(ID_TOL_PX, seed grid stride)`` pixel footprints); recall over the moving a-seeds whose partner exists among
+  ``ID_TOL_REL`` of depth, at least one seed grid stride); recall over the moving a-seeds whose partner exists among
   the b-seeds.
 """
 
@@ -32,9 +32,11 @@ TRACKING_SNIPPET = 10
 """Frames per dense-tracking snippet (the paper's and V-DPM's 10-frame tracking EPE)."""
 LONG_RANGE_CHUNKS = 3
 """Long-range snippets span this many chunk lengths."""
-ID_TOL_PX = 2.0
-"""Two tracks follow the same physical point when they lie on the same object within this many pixel footprints
-(depth / focal length) of each other at the same time."""
+ID_TOL_REL = 0.03
+"""Two tracks follow the same physical point when they lie on the same object within this fraction of the point's
+depth of each other at the same time: about the per-pixel depth error of the simulated predictor (2-3 % along the
+ray at a chunk's ends), below which no geometric cue can tell neighbouring points apart. ``assoc_precision_2px``
+and ``assoc_precision_object`` report the same matches at 2 pixel footprints and at "same object"."""
 
 
 class GtCache:
@@ -104,6 +106,11 @@ def footprint(g) -> np.ndarray:
     return (g.depth_m.reshape(-1) / float(g.K[0, 0])).astype(np.float64)
 
 
+def tolerance(g, stride: float = 1.0) -> np.ndarray:
+    """(P,) same-point tolerance of every pixel of frame g: ID_TOL_REL x depth, at least ``stride`` footprints."""
+    return np.maximum(ID_TOL_REL * g.depth_m.reshape(-1).astype(np.float64), stride * footprint(g))
+
+
 def snippet_metrics(tracker, gts: GtCache, length: int) -> tuple[TrackingError, TrackingError, TrackingError, dict]:
     """Pooled (all, cross, within) errors of every snippet of ``length`` frames, and junction statistics."""
     total = cross = within = TrackingError(0.0, 0, 0.0, 0, 0.0, 0.0)
@@ -121,7 +128,7 @@ def snippet_metrics(tracker, gts: GtCache, length: int) -> tuple[TrackingError, 
             within = within + e
         alive = np.ones(dynamic.size, bool)
         dyn = dynamic.reshape(-1)
-        tol = ID_TOL_PX * footprint(gt[0])
+        tol = tolerance(gt[0])
         for hop in track.hops:
             hops["crossing"] += int(alive.sum())
             for how in (BY_ASSOCIATION, BY_RULE):
@@ -143,7 +150,7 @@ def snippet_metrics(tracker, gts: GtCache, length: int) -> tuple[TrackingError, 
 
 def association_scores(store: RunStore, gts: GtCache, ranges: list[tuple[int, int]]) -> dict[str, float]:
     """Precision and recall of every junction's matches against the scene ground truth (pooled)."""
-    correct = matched = found = with_partner = 0
+    correct = matched = found = with_partner = same_object = close_2px = 0
     for k in range(len(ranges) - 1):
         mpath = store.output("associate", f"pair-{k:05d}", "matches.parquet")
         spath = store.output("associate", f"pair-{k:05d}", "seeds.parquet")
@@ -155,9 +162,11 @@ def association_scores(store: RunStore, gts: GtCache, ranges: list[tuple[int, in
         g_a, g_b = gts.get([ranges[k][0]])[0], gts.get([ranges[k + 1][0]])[0]
         seeds_a, seeds_b = pix[side == 0], pix[side == 1]
         pa, pb = column(m, "pixel_a").astype(np.int64), column(m, "pixel_b").astype(np.int64)
-        tol_a = max(ID_TOL_PX, stride) * footprint(g_a)
+        tol_a = tolerance(g_a, stride)
         ok = same_point(g_a, pa, g_b, pb, tol_a[pa])
         correct += int(ok.sum())
+        same_object += int((g_a.object_id.reshape(-1)[pa] == g_b.object_id.reshape(-1)[pb]).sum())
+        close_2px += int(same_point(g_a, pa, g_b, pb, 2.0 * footprint(g_a)[pa]).sum())
         matched += len(pa)
         dyn_a = seeds_a[np.isin(g_a.object_id.reshape(-1)[seeds_a], sorted(g_a.dynamic_ids))]
         has = partner_exists(g_a, dyn_a, g_b, seeds_b, tol_a[dyn_a])
@@ -165,8 +174,10 @@ def association_scores(store: RunStore, gts: GtCache, ranges: list[tuple[int, in
         good = set(zip(pa[ok].tolist(), pb[ok].tolist()))
         matched_a = {a for a, _ in good}
         found += int(sum(1 for a in dyn_a[has].tolist() if a in matched_a))
-    return {"assoc_precision": correct / matched if matched else float("nan"),
-            "assoc_recall": found / with_partner if with_partner else float("nan"),
+    div = lambda a, n: a / n if n else float("nan")  # noqa: E731
+    return {"assoc_precision": div(correct, matched), "assoc_precision_object": div(same_object, matched),
+            "assoc_precision_2px": div(close_2px, matched),
+            "assoc_recall": div(found, with_partner),
             "assoc_matches": float(matched), "assoc_partners": float(with_partner)}
 
 

@@ -1,39 +1,40 @@
 """Cross-chunk tracklet association in the aligned frame (LongDPM "Motion-Aware Trajectory Association", eq. 3-4).
 
-Pure numpy / scipy, no I/O. For an adjacent chunk pair (a, b) with overlap times Omega (T = |Omega|), each chunk
-gives per-pixel tracklets of its reference frame, (N, T, 3) positions over Omega; b's are already mapped into a's
-frame by the registered Sim(3). Every relative quantity is measured in units of the tracklet's own depth.
+Pure numpy / scipy, no I/O. For an adjacent pair (a, b) with overlap times Omega (T = |Omega|) each chunk gives
+per-pixel tracklets of its reference frame, (N, T, 3) positions over Omega, b's already in a's frame (registered
+Sim(3)). Every relative quantity is in units of the tracklet's own depth.
 
-1. Seeds (:func:`seed_tracklets`): candidates are valid, confident (``confidence_gate`` of the registration, on the
-   mean confidence over Omega) and moving (displacement over Omega > ``min_displacement_rel`` x depth). Moving
-   regions are the 8-connected components of the candidate mask. Seeds are a regular pixel grid (stride
-   :func:`seed_stride`) intersected with the candidates, plus the pixel nearest the centroid of every region the
-   grid misses, so every moving region is represented.
-2. Compensation (``compensate``). Predictors misplace every moving object rigidly and differently per chunk (a
-   wrong depth: several % of depth, coherent over the object), so after registration partners can sit further
-   apart than neighbouring points of the same surface. Per region of a, a robust ICP aligns the region's stacked
-   trajectory vectors (T x 3 values per tracklet, so position AND motion must agree) to b's: translation only,
-   started at zero, Tukey weights whose radius anneals geometrically from ``search_rel`` to ``inlier_rel`` x the
-   region's depth (a mode seeker, not a mean: points of another object are weighted out as the radius shrinks).
-   A hypothesis is accepted when at least ``min_support`` tracklets and ``min_support_frac`` of those still in
-   play end within ``inlier_rel``; its inliers take its offset and the rest of the region is fitted again (at
-   most ``max_hypotheses`` times), so a region that merges several objects (touching in the image) gets one offset
-   per object rather than a blend. Leftover tracklets of a region take the offset of the nearest (3D, at Omega's
-   first time) accepted inlier of that region; regions without an accepted hypothesis are not moved. Identities
-   of nearby objects survive because a hypothesis only moves the tracklets it explains: a rejected or foreign fit
-   never moves another region, and motion enters the ICP distance (objects moving differently never align).
-3. Endpoint gate gamma_p: pairs whose compensated positions at Omega's first time are within ``gate_rel`` x the
-   a tracklet's depth (cKDTree).
-4. Separate rejections: mean trajectory gap over Omega (after compensation) > ``max_traj_rel`` x the pair's depth
-   (mean of both); angle between the overall displacements x(T-1) - x(0) > the direction tolerance. The angle of a
-   displacement of length m carries noise of about ``sigma / m`` rad (sigma = ``dir_noise_rel`` x depth), so the
-   tolerance is ``max_dir_deg + atan(sigma / min(|d_a|, |d_b|))``, and the test is skipped when both displacements
-   are below sigma (no information). T == 1 has no displacement: no direction or velocity cue.
-5. Cost (eq. 3): ``w_traj L_traj + w_vel L_vel + w_dir L_dir``, L_traj the mean gap / depth, L_vel the mean
-   absolute difference of per-step speeds / depth, L_dir = (1 - cos angle) / 2 weighted by the direction's
-   reliability m^2 / (m^2 + sigma^2).
-6. Assignment (eq. 4): one-to-one min-weight matching on the sparse cost matrix plus one dummy column per a
-   tracklet at ``max_cost``, so tracklets may stay unmatched (entries, exits, weak evidence).
+1. Seeds (:func:`seed_tracklets`): valid, confident (registration's ``confidence_gate``) and moving (displacement
+   over Omega > ``min_displacement_rel``) pixels; regions are its 8-connected components; seeds are a regular
+   grid (:func:`seed_stride`) on it plus, per region the grid misses, its pixel nearest the region's centroid.
+2. Compensation (``compensate``). Predictors misplace each moving object rigidly and differently per chunk (a
+   wrong depth of several %), so partners can sit farther apart than neighbours on one surface. a's regions are
+   split into segments of 3D neighbours that move alike (a rigid offset leaves motion unchanged, so touching
+   objects moving differently separate). Per segment, a and b tracklets within ``search_rel`` whose motions agree
+   vote for their offset; zero and the best ``vote_peaks`` peaks are refined by a robust ICP on the stacked
+   trajectories (position and motion must agree; Tukey weights annealed from 2 x ``inlier_rel`` to ``fine_rel``;
+   point-to-plane steps on b's normals plus some point-to-point); the best Tukey score at ``fine_rel`` (mildly
+   preferring small offsets) wins. It needs ``min_support`` inliers (gap <= ``inlier_rel``) on a surface that
+   pins all three directions (``min_information``: small or flat patches slide along b's surface). Segments then
+   claim greedily, best prior-weighted support first; one moves only while ``min_support_frac`` of its support
+   lands on b tracklets no better segment claimed (a fit onto a foreign object, e.g. an object that left beside
+   one moving in parallel, is dropped). Other segments keep the registration. Translation only: a 2-3 deg error
+   moves an object of 10 % of depth by < 0.5 %, below the ICP's own bias (~0.3 %); Kabsch refinement gained none.
+3. Endpoint gate gamma_p: the ``max_candidates`` nearest b tracklets at Omega's first time within ``gate_rel``.
+4. Separate rejections: mean trajectory gap > ``max_traj_rel`` x the pair's depth (mean of both); angle between
+   the overall displacements x(T-1) - x(0) > ``max_dir_deg + atan(sigma / m)``, m the shorter displacement and
+   sigma = ``dir_noise_rel`` x depth (a displacement m has ~sigma / m rad of direction noise), skipped when both
+   are below sigma. T == 1 has no velocity or direction cue.
+5. Cost (eq. 3): w_traj L_traj + w_vel L_vel + w_dir L_dir: mean gap / depth, mean |speed difference| per step /
+   depth, (1 - cos) / 2 x m^2 / (m^2 + sigma^2) (the direction's reliability).
+6. Assignment (eq. 4): exact one-to-one min-cost matching, a dummy column per a tracklet at ``max_cost``, so
+   tracklets may stay unmatched (entries, exits, weak evidence).
+
+Defaults assume predictor noise ~0.5-1 % of depth and misplacement ~8 % (the oracle predictor): ``fine_rel`` 1 %
+sits at the noise, ``inlier_rel`` 2.5 % and ``gate_rel`` 3 % above a compensated partner's gap (noise + half a
+grid spacing + fit error, <~ 2 %) yet well below an uncompensated one; ``max_traj_rel`` 2 % likewise;
+``search_rel`` 20 % covers the difference of two chunks' 8 % errors; ``min_displacement_rel`` 1 % matches
+registration's rigidity threshold; ``max_dir_deg`` 30 leaves room for 3 deg rotation errors and turning objects.
 """
 
 from __future__ import annotations
@@ -43,9 +44,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from pydantic import Field
+from scipy.ndimage import uniform_filter
 from scipy.sparse import csr_matrix, diags, hstack
 from scipy.sparse.csgraph import connected_components, min_weight_full_bipartite_matching
-from scipy.ndimage import uniform_filter
 from scipy.spatial import cKDTree
 
 from pipeline.params import StageParams
@@ -53,22 +54,14 @@ from stages.geometry.overlap_registration import confidence_gate
 
 __all__ = ["AssociationParams", "Association", "seed_stride", "seed_tracklets", "associate_tracklets"]
 
-_MODE = "mean"
-_COARSE = np.r_[np.geomspace(5, 1, 8), 1, 1]
-ASSIGN_BATCH = 4000
-"""Candidate edges per exact assignment call (whole components are batched together)."""
-SEGMENT_K = 8
-"""Neighbours (3D, Omega's first time) each tracklet may link to when regions are split into segments."""
-ROT_ITERATIONS = 3
-NORMAL_K = 9
-P2P = 0.1
-"""Neighbours of a point (itself included) whose PCA gives its surface normal."""
-"""Rigid (Kabsch) refinement steps of an accepted segment offset."""
-_MUTUAL = False
-VOTE_A = 64
-"""Compensation votes use at most ~this many tracklets per a region (evenly spaced) ..."""
-VOTE_B = 512
-"""... against at most ~this many of b's (evenly spaced): the vote only finds the peak, ICP refines it."""
+VOTE_A, VOTE_B = 64, 512
+"""A segment votes with ~VOTE_A of its tracklets against ~VOTE_B of b's (evenly spaced; the ICP refines)."""
+ICP_STEPS, P2P = 10, 0.1
+"""ICP iterations from a vote peak; share of point-to-point in its point-to-plane normal equations."""
+NEIGHBOURS, ASSIGN_BATCH = 9, 4000
+import os
+ZERO_MARGIN = float(os.environ.get('ZM', '1.0'))
+"""Neighbours for normals and segment links; candidate edges per exact assignment call (whole components)."""
 
 
 class AssociationParams(StageParams):
@@ -77,19 +70,19 @@ class AssociationParams(StageParams):
     max_seeds: int = Field(2000, ge=1)
     """Most seed tracklets per chunk and pair (regular pixel grid; regions the grid misses add one seed each)."""
     gamma_c: float = Field(0.25, ge=0)
-    """Relative confidence gate, exactly as registration's ``confidence_gate`` on the mean confidence over Omega."""
+    """Relative confidence gate, exactly registration's ``confidence_gate`` on the mean confidence over Omega."""
     min_displacement_rel: float = Field(0.01, ge=0)
     """Moving candidates: displacement over Omega (last minus first position) > this x the tracklet's own depth."""
     gate_rel: float = Field(0.03, gt=0)
     """Endpoint gate gamma_p: compensated positions at Omega's first time within this x the a tracklet's depth."""
-    max_candidates: int = Field(8, ge=1)
+    max_candidates: int = Field(4, ge=1)
     """At most this many nearest b tracklets (at Omega's first time, within the gate) are scored per a tracklet."""
     max_traj_rel: float = Field(0.02, gt=0)
     """Reject pairs whose mean trajectory gap over Omega (after compensation) exceeds this x the pair's depth."""
     max_dir_deg: float = Field(30.0, gt=0, le=180)
-    """Reject pairs whose overall motion directions differ by more than this (plus the noise allowance), degrees."""
+    """Reject pairs whose overall motion directions differ by more than this plus the noise allowance, degrees."""
     dir_noise_rel: float = Field(0.01, ge=0)
-    """Noise floor sigma of a displacement, x depth: relaxes the direction test and weights L_dir (see module)."""
+    """Noise sigma of a displacement, x depth: relaxes the direction test and weights L_dir (module docstring)."""
     w_traj: float = Field(1.0, ge=0)
     """lambda_traj: weight of the mean trajectory gap (relative to depth)."""
     w_vel: float = Field(1.0, ge=0)
@@ -99,35 +92,30 @@ class AssociationParams(StageParams):
     max_cost: float = Field(0.05, gt=0)
     """Cost of leaving an a tracklet unmatched (its dummy column): pairs costing more are never matched."""
     compensate: bool = True
-    """Estimate and remove each moving region's rigid misplacement (translation) before gating."""
+    """Estimate and remove each moving segment's rigid misplacement (a translation) before gating."""
     search_rel: float = Field(0.2, gt=0)
-    """Compensation: initial (coarse) ICP radius, x the region's median depth: the largest offset it can find."""
+    """Compensation: largest offset searched (vote radius), x the segment's median depth."""
     inlier_rel: float = Field(0.025, gt=0)
-    """Compensation: inlier threshold on the RMS trajectory gap (x depth) and half the initial refinement radius."""
+    """Compensation: inlier threshold on a tracklet's RMS trajectory gap after the fit, x depth."""
     fine_rel: float = Field(0.01, gt=0)
-    """Compensation: final Tukey radius of the ICP and of the hypothesis score, x depth (about the noise level)."""
+    """Compensation: final ICP Tukey radius and scoring radius, x depth (about the predictor's noise level)."""
     min_support: int = Field(12, ge=1)
-    """Compensation: fewest inlier tracklets for an offset hypothesis (smaller regions are not moved)."""
-    min_support_frac: float = Field(0.5, gt=0, le=1)
-    """Compensation: a hypothesis is accepted only while it keeps this share of its inliers unclaimed by stronger
-    ones (one explaining what another already explains is a foreign object's fit)."""
-    vote_peaks: int = Field(3, ge=1)
-    """Compensation: vote peaks refined per hypothesis, besides the zero offset (the best fit wins)."""
+    """Compensation: fewest inliers for a segment to move (smaller segments keep the registration)."""
     min_information: float = Field(2.0, ge=0)
-    """Compensation: a fit needs its inliers' surface to pin all three translation directions: n x the smallest
-    eigenvalue of their mean normal outer product at least this (a small or flat patch slides along b's surface)."""
+    """Compensation: least n x smallest eigenvalue of the inliers' mean normal outer product (~0: a flat patch)."""
+    min_support_frac: float = Field(0.5, gt=0, le=1)
+    """Compensation: share of a fit's support that must land on b tracklets no better segment claimed."""
+    vote_peaks: int = Field(2, ge=1)
+    """Compensation: vote peaks refined per segment besides the zero offset (the best fit wins)."""
     segment_radius_rel: float = Field(0.05, gt=0)
-    """Compensation: neighbours farther apart than this x depth never share a segment (one offset each)."""
+    """Compensation: 3D neighbours farther apart than this x depth never share a segment (one offset each)."""
     segment_motion_rel: float = Field(0.01, ge=0)
     """Compensation: neighbours whose motions over Omega differ by more than this x depth (RMS) are separated."""
-    min_tight_frac: float = Field(0.35, ge=0, le=1)
-    """Compensation: a fit is kept only when this share of its inliers (gap <= inlier_rel) lies within fine_rel:
-    a true alignment sits at the noise level, a patch slid along a partly seen surface does not."""
 
 
 @dataclass(frozen=True)
 class Association:
-    """One-to-one links between a's and b's tracklets (unmatched tracklets simply do not appear)."""
+    """One-to-one links between a's and b's tracklets (unmatched tracklets do not appear)."""
 
     ia: np.ndarray
     """(M,) indices into tracks_a."""
@@ -140,13 +128,13 @@ class Association:
     dir_deg: np.ndarray
     """(M,) angle between the overall displacements, degrees (0 when T == 1)."""
     offset: np.ndarray
-    """(M, 3) compensation added to a's tracklet (zeros when compensate is False or its region was not moved)."""
+    """(M, 3) compensation added to a's tracklet at every time (zeros when compensate is False or not moved)."""
     n_gated: int
     """Pairs passing the endpoint gate."""
     n_rejected_traj: int
     """Gated pairs rejected by the trajectory-gap limit."""
     n_rejected_dir: int
-    """Gated pairs (within the trajectory limit) rejected by the direction limit."""
+    """Gated pairs within the trajectory limit rejected by the direction limit."""
 
 
 def seed_stride(n_candidates: int, max_seeds: int) -> int:
@@ -159,12 +147,9 @@ def seed_stride(n_candidates: int, max_seeds: int) -> int:
 
 def seed_tracklets(conf_mean: np.ndarray, disp_rel: np.ndarray, valid: np.ndarray, p: AssociationParams
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Seeds of one chunk's reference image: (flat pixel indices (n,) int64 ascending, region label (n,) int64).
-
-    ``conf_mean``: (H, W) mean confidence over Omega; ``disp_rel``: (H, W) displacement over Omega / own depth;
-    ``valid``: (H, W) bool. The confidence gate is computed over the valid pixels. Labels are >= 0, consecutive
-    over the 8-connected regions of the candidate mask. At most ~max_seeds grid seeds plus one per region missed.
-    """
+    """(flat pixel indices (n,) int64 ascending, region labels (n,) int64 >= 0) of one chunk's reference image from
+    ``conf_mean`` (H, W) (mean confidence over Omega; the gate's median is over valid pixels), ``disp_rel`` (H, W)
+    (displacement over Omega / depth) and ``valid`` (H, W): <= max_seeds grid seeds plus one per region missed."""
     valid = np.asarray(valid, bool)
     cand = np.zeros(valid.shape, bool)
     if valid.any():
@@ -174,55 +159,26 @@ def seed_tracklets(conf_mean: np.ndarray, disp_rel: np.ndarray, valid: np.ndarra
     if n_cand == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     n_lab, lab = cv2.connectedComponents(cand.astype(np.uint8), connectivity=8, ltype=cv2.CV_32S)
-    lab = lab.reshape(-1).astype(np.int64) - 1  # -1 background, regions 0..n_lab-2
+    lab = lab.reshape(-1).astype(np.int64) - 1  # -1 background, regions 0 .. n_lab - 2
     H, W = cand.shape
     s = seed_stride(n_cand, p.max_seeds)
     grid = np.zeros((H, W), bool)
     grid[s // 2::s, s // 2::s] = True
     flat = np.flatnonzero(cand.reshape(-1) & grid.reshape(-1))
     missed = np.setdiff1d(np.arange(n_lab - 1), lab[flat])
-    if missed.size:  # the region pixel nearest each missed region's centroid
+    if missed.size:  # each missed region's pixel nearest its centroid
         pix = np.flatnonzero(np.isin(lab, missed))
         r, y, x = lab[pix], pix // W, pix % W
         cnt = np.bincount(r, minlength=n_lab - 1)
-        cy = np.bincount(r, y, n_lab - 1)[r] / cnt[r]
-        cx = np.bincount(r, x, n_lab - 1)[r] / cnt[r]
+        cy, cx = np.bincount(r, y, n_lab - 1)[r] / cnt[r], np.bincount(r, x, n_lab - 1)[r] / cnt[r]
         order = np.lexsort(((y - cy) ** 2 + (x - cx) ** 2, r))
-        first = order[np.r_[True, r[order][1:] != r[order][:-1]]]
-        flat = np.union1d(flat, pix[first])
+        flat = np.union1d(flat, pix[order[np.r_[True, r[order][1:] != r[order][:-1]]]])
     return flat.astype(np.int64), lab[flat]
 
 
-def _refine(fa: np.ndarray, scale: np.ndarray, t: np.ndarray, radii: np.ndarray, tree_b: cKDTree, fb: np.ndarray,
-            nb: np.ndarray, T: int) -> tuple[np.ndarray, np.ndarray]:
-    """Robust translation ICP of stacked trajectories ``fa`` (n, 3T) onto b's ``fb``, from K offsets ``t`` (K, 3) at
-    once. Tukey weights on the RMS trajectory gap (a's nearest b in 3T) with radius ``radii[k]`` x depth (``scale``
-    (n,)) at iteration k; point-to-plane steps on b's normals ``nb`` (Nb, 3), regularised by a share ``P2P`` of
-    point-to-point (a curved surface converges in a few steps instead of creeping along its shallow directions).
-    Returns the offsets (K, 3) and the final RMS gaps / depth (K, n)."""
-    K, n = len(t), len(fa)
-    root_t = np.sqrt(T)
-    for rel in radii:
-        q = (fa[None] + np.tile(t, T)[:, None]).reshape(K * n, 3 * T)
-        dist, j = tree_b.query(q, distance_upper_bound=rel * root_t * float(scale.max()))
-        u = (dist.reshape(K, n) / (root_t * rel * scale)).reshape(-1)
-        ok = u < 1.0
-        w = np.zeros(K * n)
-        w[ok] = (1.0 - u[ok] ** 2) ** 2
-        res, nrm = np.zeros((K * n, 3)), np.zeros((K * n, 3))
-        res[ok] = (fb[j[ok]] - q[ok]).reshape(-1, T, 3).mean(axis=1)
-        nrm[ok] = nb[j[ok]]
-        w, res, nrm = w.reshape(K, n), res.reshape(K, n, 3), nrm.reshape(K, n, 3)
-        A = np.einsum("kn,kni,knj->kij", w, nrm, nrm) + P2P * w.sum(axis=1)[:, None, None] * np.eye(3)
-        g = np.einsum("kn,kni,kn->ki", w, nrm, np.einsum("kni,kni->kn", nrm, res)) + P2P * np.einsum("kn,kni->ki", w, res)
-        t = t + np.linalg.solve(A + 1e-12 * np.eye(3), g[..., None])[..., 0]
-    dist = tree_b.query((fa[None] + np.tile(t, T)[:, None]).reshape(K * n, 3 * T))[0]
-    return t, dist.reshape(K, n) / (root_t * scale)
-
-
 def _normals(x: np.ndarray) -> np.ndarray:
-    """(n, 3) unit surface normals of the points x (n, 3): the least-spread axis of each point's NORMAL_K nearest."""
-    k = min(NORMAL_K, len(x))
+    """(n, 3) unit surface normals of points x (n, 3): the least-spread axis of each point's NEIGHBOURS nearest."""
+    k = min(NEIGHBOURS, len(x))
     if k < 3:
         return np.zeros_like(x)
     nb = x[cKDTree(x).query(x, k=k)[1]]
@@ -230,13 +186,43 @@ def _normals(x: np.ndarray) -> np.ndarray:
     return np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))[1][:, :, 0]
 
 
-def _vote_peaks(xa: np.ndarray, xb: np.ndarray, d: float, p: AssociationParams) -> np.ndarray:
-    """Offset hypotheses (k, 3) of one segment, best first: peaks of a Hough vote over a -> b offsets.
+def _soft(gap: np.ndarray, p: AssociationParams) -> np.ndarray:
+    """Tukey weights of relative RMS trajectory gaps at fine_rel: the fit quality of a hypothesis."""
+    return np.clip(1.0 - (gap / p.fine_rel) ** 2, 0.0, None) ** 2
 
-    Every (a, b) pair within ``search_rel`` x ``d`` at Omega's first time whose motions over Omega agree (RMS gap
-    of x(t) - x(0) at most ``inlier_rel`` x d) votes for its mean offset, in cells of inlier_rel / 2; peaks of the
-    box-smoothed votes (suppressing +-2 cells around each) are refined to the centroid of their 5^3 cells.
-    """
+
+def _prior(t: np.ndarray, d: float, p: AssociationParams) -> np.ndarray:
+    """Mild preference for small offsets t (..., 3) at depth d: 1 at zero, 0.5 at search_rel x d."""
+    return 1.0 - 0.5 * np.minimum(1.0, np.linalg.norm(t, axis=-1) / (p.search_rel * d)) ** 2
+
+
+def _icp(fa: np.ndarray, scale: np.ndarray, t: np.ndarray, radii: np.ndarray, tree_b: cKDTree, fb: np.ndarray,
+         nb: np.ndarray, T: int) -> tuple[np.ndarray, np.ndarray]:
+    """Robust translation ICP of stacked trajectories ``fa`` (n, 3T) onto b's ``fb`` from K offsets ``t`` (K, 3):
+    step k pairs each with its nearest b in 3T, Tukey-weighted on the RMS gap at ``radii[k]`` x depth ``scale`` (n,),
+    point-to-plane on b's normals ``nb`` plus P2P point-to-point. Returns offsets (K, 3), final gaps / depth (K, n)."""
+    K, n = len(t), len(fa)
+    root = np.sqrt(T)
+    for rel in radii:
+        q = (fa[None] + np.tile(t, T)[:, None]).reshape(K * n, 3 * T)
+        dist, j = tree_b.query(q, distance_upper_bound=rel * root * float(scale.max()))
+        u = (dist.reshape(K, n) / (root * rel * scale)).reshape(-1)
+        ok = u < 1.0
+        w, res, nrm = np.zeros(K * n), np.zeros((K * n, 3)), np.zeros((K * n, 3))
+        w[ok] = (1.0 - u[ok] ** 2) ** 2
+        res[ok] = (fb[j[ok]] - q[ok]).reshape(-1, T, 3).mean(axis=1)
+        nrm[ok] = nb[j[ok]]
+        w, res, nrm = w.reshape(K, n), res.reshape(K, n, 3), nrm.reshape(K, n, 3)
+        A = np.einsum("kn,kni,knj->kij", w, nrm, nrm) + (P2P * w.sum(axis=1) + 1e-12)[:, None, None] * np.eye(3)
+        g = np.einsum("kn,kni->ki", w * np.einsum("kni,kni->kn", nrm, res), nrm) + P2P * np.einsum("kn,kni->ki", w, res)
+        t = t + np.linalg.solve(A, g[..., None])[..., 0]
+    dist = tree_b.query((fa[None] + np.tile(t, T)[:, None]).reshape(K * n, 3 * T))[0]
+    return t, dist.reshape(K, n) / (root * scale)
+
+
+def _vote_peaks(xa: np.ndarray, xb: np.ndarray, d: float, p: AssociationParams) -> np.ndarray:
+    """(k, 3) offset peaks, best first: pairs within search_rel x d whose motions x(t) - x(0) agree (RMS gap <=
+    inlier_rel x d) vote in cells of inlier_rel / 2; box-smoothed maxima, each refined to its 5^3 cells' centroid."""
     T = xa.shape[1]
     pairs = cKDTree(xa[:, 0]).sparse_distance_matrix(cKDTree(xb[:, 0]), p.search_rel * d, output_type="ndarray")
     ia, ib = pairs["i"], pairs["j"]
@@ -258,135 +244,102 @@ def _vote_peaks(xa: np.ndarray, xb: np.ndarray, d: float, p: AssociationParams) 
         if hist[c] * 27 < 3:  # fewer than 3 votes around it
             break
         box = tuple(slice(max(0, x - 2), x + 3) for x in c)
-        w = raw[box]
-        grid = np.stack(np.meshgrid(*[np.arange(sl.start, min(sl.stop, n)) for sl in box], indexing="ij"), -1)
-        peaks.append(((grid * w[..., None]).sum(axis=(0, 1, 2)) / w.sum() + 0.5) * h - p.search_rel * d)
+        grid = np.stack(np.meshgrid(*[np.arange(b.start, min(b.stop, n)) for b in box], indexing="ij"), -1)
+        peaks.append((np.einsum("xyzc,xyz->c", grid, raw[box]) / raw[box].sum() + 0.5) * h - p.search_rel * d)
         hist[box] = 0
     return np.array(peaks).reshape(-1, 3)
 
 
-def _soft(gap: np.ndarray, p: AssociationParams) -> np.ndarray:
-    """Tukey weight of each RMS trajectory gap (relative) at the fine radius: the fit quality of a hypothesis."""
-    return np.clip(1.0 - (gap / p.fine_rel) ** 2, 0.0, None) ** 2
-
-
-def _information(normal: np.ndarray) -> float:
-    """How well a surface patch with unit normals (n, 3) pins a translation: n x the smallest eigenvalue of their
-    mean outer product. ~0 for a plane or a small, nearly flat patch (it can slide along itself), large for curved
-    or folded surfaces seen whole."""
-    return float(len(normal) * np.linalg.eigvalsh(normal.T @ normal / max(len(normal), 1))[0])
-
-
-def _segment_offset(seg: np.ndarray, tracks_a: np.ndarray, depth_a: np.ndarray, tree_b: cKDTree, fb: np.ndarray,
-                    nb: np.ndarray, vote_b: np.ndarray, p: AssociationParams) -> tuple | None:
-    """Offset of one segment: (offset (3,), RMS gaps / depth (n,), nearest b (n,), usable) or None without evidence.
-
-    Candidates are the best vote peaks and the zero offset, each refined by a short ICP on a subsample and scored by
-    its Tukey weights at ``fine_rel`` (mildly preferring small offsets); the best is refined on the whole segment.
-    It is usable when tight (``min_tight_frac``) and unique (no candidate farther than inlier_rel explains its
-    inliers nearly as well, ``uniqueness``): otherwise the segment's alignment is ambiguous.
-    """
-    T = tracks_a.shape[1]
-    fa = tracks_a.reshape(len(tracks_a), 3 * T)
-    d = float(np.median(depth_a[seg]))
-    sub = seg[:: max(1, seg.size // VOTE_A)]
-    peaks = _vote_peaks(tracks_a[sub], vote_b, d, p)
-    cand, gaps = _refine(fa[sub], depth_a[sub], np.zeros((1, 3)), np.full(4, p.fine_rel), tree_b, fb, nb, T)
-    if len(peaks):  # zero (the registration is right) is refined locally, vote peaks from a wide radius
-        c2, g2 = _refine(fa[sub], depth_a[sub], peaks, _COARSE * p.fine_rel, tree_b, fb, nb, T)
-        cand, gaps = np.vstack([cand, c2]), np.vstack([gaps, g2])
-    ws = _soft(gaps, p)
-    prior = 1.0 - 0.5 * np.minimum(1.0, np.linalg.norm(cand, axis=1) / (p.search_rel * d)) ** 2
-    best = int(np.argmax(ws.sum(axis=1) * prior))
-    t, w = cand[best], ws[best]
-    inl_sub = w > 0
-    if not inl_sub.any():
-        return None
-    fine = seg[:: max(1, seg.size // (4 * VOTE_A))]
-    t = _refine(fa[fine], depth_a[fine], t[None], np.full(3, p.fine_rel), tree_b, fb, nb, T)[0][0]
-    dist, nn = tree_b.query(fa[seg] + np.tile(t, T))
-    gap = dist / (np.sqrt(T) * depth_a[seg])
-    inl = gap <= p.inlier_rel
-    if inl.sum() < p.min_support:
-        return None
-    usable = ((gap[inl] <= p.fine_rel).mean() >= p.min_tight_frac
-              and _information(nb[nn[inl]]) >= p.min_information)
-    return t, gap, nn, usable
-
-
 def _segments(tracks_a: np.ndarray, depth_a: np.ndarray, region_a: np.ndarray, p: AssociationParams) -> np.ndarray:
-    """(Na,) segment labels: each region split into pieces that are connected in 3D and move alike.
-
-    Links join each tracklet to its ``SEGMENT_K`` nearest neighbours (Omega's first time) of the same region that
-    lie within ``segment_radius_rel`` x depth and whose motion x(t) - x(0) differs by at most
-    ``segment_motion_rel`` x depth (RMS over Omega). Misplacement is a rigid offset, which leaves motion unchanged,
-    so touching objects that move differently separate before any offset is fitted.
-    """
+    """(Na,) segment labels: components of links to the nearest neighbours (Omega's first time) in the same region,
+    within segment_radius_rel x depth, whose motions x(t) - x(0) differ by <= segment_motion_rel x depth (RMS)."""
     Na, T, _ = tracks_a.shape
-    k = min(SEGMENT_K + 1, Na)
-    dist, nb = cKDTree(tracks_a[:, 0]).query(tracks_a[:, 0], k=k)
-    dist, nb = dist.reshape(Na, k), nb.reshape(Na, k)
+    k = min(NEIGHBOURS, Na)
+    dist, j = (v.reshape(-1) for v in cKDTree(tracks_a[:, 0]).query(tracks_a[:, 0], k=k))
     i = np.repeat(np.arange(Na), k)
-    j, dist = nb.reshape(-1), dist.reshape(-1)
-    ok = (j < Na) & (region_a[i] == region_a[np.minimum(j, Na - 1)]) & (dist <= p.segment_radius_rel * depth_a[i])
+    ok = (region_a[i] == region_a[j]) & (dist <= p.segment_radius_rel * depth_a[i])
     i, j = i[ok], j[ok]
     if T > 1:
-        m = tracks_a[:, 1:] - tracks_a[:, :1]
-        gap = np.sqrt((np.linalg.norm(m[i] - m[j], axis=2) ** 2).mean(axis=1))
-        keep = gap <= p.segment_motion_rel * depth_a[i]
+        dm = (tracks_a[i, 1:] - tracks_a[i, :1]) - (tracks_a[j, 1:] - tracks_a[j, :1])
+        keep = np.einsum("ptk,ptk->p", dm, dm) <= (T - 1) * (p.segment_motion_rel * depth_a[i]) ** 2
         i, j = i[keep], j[keep]
     return connected_components(csr_matrix((np.ones(i.size), (i, j)), shape=(Na, Na)), directed=False)[1]
 
 
+def _segment_fit(seg: np.ndarray, tracks_a: np.ndarray, depth_a: np.ndarray, tree_b: cKDTree, fb: np.ndarray,
+                 nb: np.ndarray, vote_b: np.ndarray, p: AssociationParams) -> tuple | None:
+    """(offset (3,), RMS gaps / depth (n,), nearest b (n,)) of one segment, or None when it must not move."""
+    T, fa, d = tracks_a.shape[1], tracks_a.reshape(len(tracks_a), -1), float(np.median(depth_a[seg]))
+    sub = seg[:: max(1, seg.size // VOTE_A)]
+    cand, gaps = _icp(fa[sub], depth_a[sub], np.zeros((1, 3)), np.full(4, p.fine_rel), tree_b, fb, nb, T)
+    peaks = _vote_peaks(tracks_a[sub], vote_b, d, p)
+    if len(peaks):  # zero (the registration is right) is refined locally, vote peaks from a wide radius
+        radii = np.r_[np.geomspace(2 * p.inlier_rel, p.fine_rel, ICP_STEPS - 2), p.fine_rel, p.fine_rel]
+        c2, g2 = _icp(fa[sub], depth_a[sub], peaks, radii, tree_b, fb, nb, T)
+        cand, gaps = np.vstack([cand, c2]), np.vstack([gaps, g2])
+    score = _soft(gaps, p).sum(axis=1) * _prior(cand, d, p)
+    best = int(np.argmax(score))
+    if best == 0 or score[best] <= ZERO_MARGIN * score[0]:  # staying put (registration right) not clearly beaten
+        return None
+    fine = seg[:: max(1, seg.size // (4 * VOTE_A))]
+    t = _icp(fa[fine], depth_a[fine], cand[best][None], np.full(3, p.fine_rel), tree_b, fb, nb, T)[0][0]
+    dist, nn = tree_b.query(fa[seg] + np.tile(t, T))
+    gap = dist / (np.sqrt(T) * depth_a[seg])
+    inl = gap <= p.inlier_rel
+    normal, n = nb[nn[inl]], max(int(inl.sum()), 1)  # b's surface where the inliers land: pins every direction?
+    if n < p.min_support or n * np.linalg.eigvalsh(normal.T @ normal / n)[0] < p.min_information:
+        return None
+    return t, gap, nn
+
+
 def _compensation(tracks_a: np.ndarray, depth_a: np.ndarray, region_a: np.ndarray, tracks_b: np.ndarray,
                   p: AssociationParams) -> np.ndarray:
-    """(Na, 3) offsets added to a's tracklets at every time (see the module docstring, step 2)."""
+    """(Na, 3) offsets added to a's tracklets at every time (module docstring, step 2)."""
     Na, T, _ = tracks_a.shape
-    offset = np.zeros((Na, 3))
     fb = tracks_b.reshape(len(tracks_b), 3 * T)
-    tree_b = cKDTree(fb)
-    nb = _normals(tracks_b[:, 0])
+    tree_b, nb = cKDTree(fb), _normals(tracks_b[:, 0])
     vote_b = tracks_b[:: max(1, len(tracks_b) // VOTE_B)]
-    segment = _segments(tracks_a, depth_a, region_a, p)
-    hyps = []  # (segment members, compensated tracks, gaps, nearest b, weights)
-    for r in np.unique(segment):
-        seg = np.flatnonzero(segment == r)
-        fit = _segment_offset(seg, tracks_a, depth_a, tree_b, fb, nb, vote_b, p) if seg.size >= p.min_support else None
-        if fit is not None and fit[3]:
-            hyps.append((seg, fit[0], fit[1], fit[2], _soft(fit[1], p)))
-    # Greedy exclusive selection: the best fitting segment moves, and neither its inliers nor the b tracklets they
-    # land on can support another segment (a fit onto a foreign object loses its support and is not applied).
-    claimed_a, claimed_b = np.zeros(Na, bool), np.zeros(len(tracks_b), bool)
-    initial = np.array([w.sum() for *_, w in hyps])
-    done = np.zeros(len(hyps), bool)
-    while not done.all():
-        free = [(g <= p.inlier_rel) & ~claimed_a[m] & ~claimed_b[nn] for m, _, g, nn, _ in hyps]
-        support = np.array([w[f].sum() for f, (*_, w) in zip(free, hyps)])
+    segment = _segments(tracks_a, depth_a, np.asarray(region_a), p)
+    fa = tracks_a.reshape(Na, 3 * T)
+    order = np.argsort(segment, kind="stable")
+    fits = []  # (members, offset, gap, nearest b, weights)
+    for seg in np.split(order, np.flatnonzero(np.diff(segment[order])) + 1):
+        fit = _segment_fit(seg, tracks_a, depth_a, tree_b, fb, nb, vote_b, p) if seg.size >= p.min_support else None
+        if fit is not None:
+            fits.append((seg, *fit, _soft(fit[1], p) * _prior(fit[0], float(np.median(depth_a[seg])), p)))
+    offset = np.zeros((Na, 3))
+    claimed = np.zeros(len(tracks_b), bool)
+    initial = [w.sum() for *_, w in fits]
+    done = np.zeros(len(fits), bool)
+    while not done.all():  # greedy, best (prior-weighted) support first: a and b tracklets support one segment
+        free = [(g <= p.inlier_rel) & ~claimed[nn] for _, _, g, nn, _ in fits]
+        support = np.array([w[f].sum() for f, (*_, w) in zip(free, fits)])
         k = int(np.argmax(np.where(done, -1.0, support)))
-        m, t, g, nn, w = hyps[k]
+        m, t, _, nn, _ = fits[k]
         if free[k].sum() >= p.min_support and support[k] >= p.min_support_frac * initial[k]:
-            claimed_a[m[free[k]]], claimed_b[nn[free[k]]] = True, True
-            offset[m] = t
+            offset[m] = t  # and claims every b tracklet within inlier_rel of its moved tracklets
+            moved = fa[m] + np.tile(t, T)
+            r = p.inlier_rel * np.sqrt(T) * float(depth_a[m].max())
+            lo, hi = moved[:, :3].min(axis=0) - r, moved[:, :3].max(axis=0) + r
+            box = np.flatnonzero(((fb[:, :3] >= lo) & (fb[:, :3] <= hi)).all(axis=1))
+            claimed[box[cKDTree(moved).query(fb[box], distance_upper_bound=r)[0] <= r]] = True
         done[k] = True
     return offset
 
 
 def _assign(ia: np.ndarray, ib: np.ndarray, cost: np.ndarray, Na: int, Nb: int, dummy: float) -> np.ndarray:
-    """Indices of the candidate edges (ia, ib, cost) chosen by the min-cost one-to-one matching (eq. 4) in which
-    every a tracklet may stay unmatched at cost ``dummy`` (one dummy column per row).
-
-    Exact, solved per batch of connected components of the candidate graph (the sparse LAPJV solver is superlinear
-    in the rows, and objects rarely touch); components of a single edge are matched directly.
-    """
+    """Indices of the candidate edges chosen by the exact min-cost one-to-one matching in which each a tracklet may
+    stay unmatched at cost ``dummy``. Solved per batch of connected components of the candidate graph (the sparse
+    LAPJV solver is superlinear in its rows); single-edge components are matched directly."""
     n, lab = connected_components(csr_matrix((np.ones(ia.size), (ia, ib + Na)), shape=(Na + Nb, Na + Nb)),
                                   directed=False)
     comp = lab[ia]
     size = np.bincount(comp, minlength=n)
     chosen = [np.flatnonzero(size[comp] == 1)]
-    batch = np.cumsum(np.where(size > 1, size, 0)) // ASSIGN_BATCH  # consecutive components, ~ASSIGN_BATCH edges
     multi = np.flatnonzero(size[comp] > 1)
-    for e in np.split(multi[np.argsort(batch[comp[multi]], kind="stable")],
-                      np.flatnonzero(np.diff(np.sort(batch[comp[multi]]))) + 1) if multi.size else []:
+    batch = (np.cumsum(np.where(size > 1, size, 0)) // ASSIGN_BATCH)[comp[multi]]
+    order = np.argsort(batch, kind="stable")
+    for e in np.split(multi[order], np.flatnonzero(np.diff(batch[order])) + 1) if multi.size else []:
         ur, r = np.unique(ia[e], return_inverse=True)
         uc, q = np.unique(ib[e], return_inverse=True)
         S = csr_matrix((cost[e] + 1e-9, (r, q)), shape=(ur.size, uc.size))  # explicit zeros would be dropped
@@ -394,15 +347,9 @@ def _assign(ia: np.ndarray, ib: np.ndarray, cost: np.ndarray, Na: int, Nb: int, 
                                                                format="csr"))
         real = cols < uc.size
         key = r * uc.size + q
-        order = np.argsort(key)
-        chosen.append(e[order[np.searchsorted(key[order], rows[real] * uc.size + cols[real])]])
+        by_key = np.argsort(key)
+        chosen.append(e[by_key[np.searchsorted(key[by_key], rows[real] * uc.size + cols[real])]])
     return np.sort(np.concatenate(chosen))
-
-
-def _empty(n_gated: int = 0, n_traj: int = 0, n_dir: int = 0) -> Association:
-    z = np.zeros(0)
-    return Association(np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, z, np.zeros((0, 3)), n_gated, n_traj,
-                       n_dir)
 
 
 def _match(xa: np.ndarray, xb: np.ndarray, da: np.ndarray, db: np.ndarray, p: AssociationParams) -> tuple:
@@ -443,18 +390,18 @@ def associate_tracklets(tracks_a: np.ndarray, tracks_b: np.ndarray, depth_a: np.
     """One-to-one association (eq. 3-4) of tracks_a (Na, T, 3) and tracks_b (Nb, T, 3), both in a's frame.
 
     ``depth_a`` (Na,), ``depth_b`` (Nb,): each tracklet's own depth (the relative unit); ``region_a`` (Na,),
-    ``region_b`` (Nb,): region labels from :func:`seed_tracklets` (a's drive the compensation; b's are accepted
-    for symmetry and unused). Unmatched tracklets are simply absent from the result.
+    ``region_b`` (Nb,): labels from :func:`seed_tracklets` (a's drive the compensation; b's are accepted for
+    symmetry and unused). Empty inputs give an empty association.
     """
-    tracks_a = np.asarray(tracks_a, np.float64)
-    tracks_b = np.asarray(tracks_b, np.float64)
+    xa, xb = np.asarray(tracks_a, np.float64), np.asarray(tracks_b, np.float64)
     da, db = np.asarray(depth_a, np.float64), np.asarray(depth_b, np.float64)
-    Na, Nb = len(tracks_a), len(tracks_b)
+    Na, Nb = len(xa), len(xb)
     if Na == 0 or Nb == 0:
-        return _empty()
-    if tracks_b.shape[1] != tracks_a.shape[1]:
-        raise ValueError(f"tracklets cover different overlaps: T = {tracks_a.shape[1]} and {tracks_b.shape[1]}")
-    off = _compensation(tracks_a, da, np.asarray(region_a), tracks_b, p) if p.compensate else np.zeros((Na, 3))
-    res = _match(tracks_a + off[:, None, :], tracks_b, da, db, p)
-    ia, ib, cost, traj, ang, n_gated, n_traj, n_dir = res
+        z = np.zeros(0)
+        return Association(np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, z, np.zeros((0, 3)), 0, 0, 0)
+    if xa.shape[1:] != xb.shape[1:]:
+        raise ValueError(f"tracklets cover different overlaps: {xa.shape[1:]} and {xb.shape[1:]}")
+    off = _compensation(xa, da, np.asarray(region_a), xb, p) if p.compensate else np.zeros((Na, 3))
+    ia, ib, cost, traj, ang, n_gated, n_traj, n_dir = _match(xa + off[:, None, :], xb, da, db, p)
     return Association(ia, ib, cost, traj, ang, off[ia], n_gated, n_traj, n_dir)
+
