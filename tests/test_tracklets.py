@@ -199,8 +199,10 @@ def test_compensation_matters_and_is_harmless_without_misplacement():
         on_, off_ = score(a, b, run(a, b)), score(a, b, run(a, b, off))
         assert off_["precision"] < on_["precision"] - 0.3 and off_["recall"] < 0.2, (on_, off_)
         a, b = pair(random_scene(seed), np.random.default_rng(100 + seed), misplaced=False)
-        on_, off_ = score(a, b, run(a, b)), score(a, b, run(a, b, off))
+        res = run(a, b)
+        on_, off_ = score(a, b, res), score(a, b, run(a, b, off))
         assert on_["precision"] >= off_["precision"] - 0.03 and on_["recall"] >= off_["recall"] - 0.03, (on_, off_)
+        assert np.mean(np.all(res.offset == 0, axis=1)) >= 0.9  # a registration that is right stays put
 
 
 def test_crossing_opposite_directions_not_swapped():
@@ -289,6 +291,21 @@ def test_touching_objects_in_one_region_get_their_own_offsets(seed):
         assert (a.obj[res.ia] == k).sum() >= 0.7 * (a.obj == k).sum(), s
 
 
+def test_flat_patch_is_not_slid():
+    """A thin disc misplaced by 8 % plus a 4 % slide along itself: its surface cannot pin the slide, so it is not
+    moved (and, still misplaced, not linked) rather than slid to a wrong place."""
+    for seed in range(3):
+        rng = np.random.default_rng(40 + seed)
+        d = rng.uniform(4, 8)
+        disc = Obj(np.array([0.0, 0.0, d]), np.array([0.12, 0.1, 0.004]) * d, 0.03 * d * unit(rng.normal(size=3)),
+                   Rotation.from_rotvec(np.radians(rng.uniform(-20, 20, 3))).as_matrix())
+        misplace(disc, rng)
+        disc.err_t = disc.err_t + 0.04 * d * unit(np.r_[rng.normal(size=2), 0])
+        a, b = pair([disc], rng)
+        res = run(a, b)
+        assert np.all(res.offset == 0) and score(a, b, res)["matches"] <= 10
+
+
 def test_single_time_and_empty_inputs():
     a, b = pair(random_scene(5), np.random.default_rng(5), misplaced=False)
     res = associate_tracklets(a.tracks[:, :1], b.tracks[:, :1], a.depth, b.depth, a.region, b.region, P)
@@ -316,7 +333,7 @@ def test_result_fields_consistent():
 
 def test_speed_4000_per_side():
     """Na = Nb = 4000, T = 4 (seeds subsampled to exactly 4000 per side)."""
-    cam = Cam(512, 384, 440.0)
+    cam = Cam(320, 240, 275.0)
     p = P.model_copy(update={"max_seeds": 10 ** 6})  # every candidate, then 4000 at random
     a, b = pair(random_scene(1, n_obj=8, cam=cam), np.random.default_rng(7), p, cam=cam)
     rng = np.random.default_rng(0)

@@ -13,13 +13,14 @@ Sim(3)). Every relative quantity is in units of the tracklet's own depth.
    objects moving differently separate). Per segment, a and b tracklets within ``search_rel`` whose motions agree
    vote for their offset; zero and the best ``vote_peaks`` peaks are refined by a robust ICP on the stacked
    trajectories (position and motion must agree; Tukey weights annealed from 2 x ``inlier_rel`` to ``fine_rel``;
-   point-to-plane steps on b's normals plus some point-to-point); the best Tukey score at ``fine_rel`` (mildly
-   preferring small offsets) wins. It needs ``min_support`` inliers (gap <= ``inlier_rel``) on a surface that
-   pins all three directions (``min_information``: small or flat patches slide along b's surface). Segments then
-   claim greedily, best prior-weighted support first; one moves only while ``min_support_frac`` of its support
-   lands on b tracklets no better segment claimed (a fit onto a foreign object, e.g. an object that left beside
-   one moving in parallel, is dropped). Other segments keep the registration. Translation only: a 2-3 deg error
-   moves an object of 10 % of depth by < 0.5 %, below the ICP's own bias (~0.3 %); Kabsch refinement gained none.
+   point-to-plane steps on b's normals plus some point-to-point). The best Tukey score at ``fine_rel`` (mildly
+   preferring small offsets) must beat staying put (zero) ``stay_margin`` times, with ``min_support`` inliers
+   (gap <= ``inlier_rel``) on a surface pinning all three directions (``min_normal_spread``: small or flat patches
+   slide along b's surface). Segments then claim greedily, best prior-weighted support first; one moves only
+   while ``min_support_frac`` of its support lands on b tracklets no better segment claimed (a fit onto a foreign
+   object, e.g. an object that left beside one moving in parallel, is dropped). Other segments keep the
+   registration. Translation only: a 2-3 deg error moves an object of 10 % of depth by < 0.5 %, below the ICP's
+   own bias (~0.3 %); a Kabsch refinement gained nothing on the planted tests.
 3. Endpoint gate gamma_p: the ``max_candidates`` nearest b tracklets at Omega's first time within ``gate_rel``.
 4. Separate rejections: mean trajectory gap > ``max_traj_rel`` x the pair's depth (mean of both); angle between
    the overall displacements x(T-1) - x(0) > ``max_dir_deg + atan(sigma / m)``, m the shorter displacement and
@@ -58,10 +59,8 @@ VOTE_A, VOTE_B = 64, 512
 """A segment votes with ~VOTE_A of its tracklets against ~VOTE_B of b's (evenly spaced; the ICP refines)."""
 ICP_STEPS, P2P = 10, 0.1
 """ICP iterations from a vote peak; share of point-to-point in its point-to-plane normal equations."""
-NEIGHBOURS, ASSIGN_BATCH = 9, 4000
-import os
-ZERO_MARGIN = float(os.environ.get('ZM', '1.0'))
-"""Neighbours for normals and segment links; candidate edges per exact assignment call (whole components)."""
+NEIGHBOURS, NORMAL_K, ASSIGN_BATCH = 9, 16, 4000
+"""Neighbours of the segment links and of the (PCA) normals; candidate edges per exact assignment call."""
 
 
 class AssociationParams(StageParams):
@@ -101,10 +100,12 @@ class AssociationParams(StageParams):
     """Compensation: final ICP Tukey radius and scoring radius, x depth (about the predictor's noise level)."""
     min_support: int = Field(12, ge=1)
     """Compensation: fewest inliers for a segment to move (smaller segments keep the registration)."""
-    min_information: float = Field(2.0, ge=0)
-    """Compensation: least n x smallest eigenvalue of the inliers' mean normal outer product (~0: a flat patch)."""
+    min_normal_spread: float = Field(0.03, ge=0, le=1 / 3)
+    """Compensation: least smallest eigenvalue of the inliers' mean normal outer product (0 plane, 1/3 sphere)."""
     min_support_frac: float = Field(0.5, gt=0, le=1)
     """Compensation: share of a fit's support that must land on b tracklets no better segment claimed."""
+    stay_margin: float = Field(2.0, ge=1)
+    """Compensation: a segment moves only if its best offset scores this many times the (locally refined) zero."""
     vote_peaks: int = Field(2, ge=1)
     """Compensation: vote peaks refined per segment besides the zero offset (the best fit wins)."""
     segment_radius_rel: float = Field(0.05, gt=0)
@@ -177,8 +178,8 @@ def seed_tracklets(conf_mean: np.ndarray, disp_rel: np.ndarray, valid: np.ndarra
 
 
 def _normals(x: np.ndarray) -> np.ndarray:
-    """(n, 3) unit surface normals of points x (n, 3): the least-spread axis of each point's NEIGHBOURS nearest."""
-    k = min(NEIGHBOURS, len(x))
+    """(n, 3) unit surface normals of points x (n, 3): the least-spread axis of each point's NORMAL_K nearest."""
+    k = min(NORMAL_K, len(x))
     if k < 3:
         return np.zeros_like(x)
     nb = x[cKDTree(x).query(x, k=k)[1]]
@@ -279,7 +280,7 @@ def _segment_fit(seg: np.ndarray, tracks_a: np.ndarray, depth_a: np.ndarray, tre
         cand, gaps = np.vstack([cand, c2]), np.vstack([gaps, g2])
     score = _soft(gaps, p).sum(axis=1) * _prior(cand, d, p)
     best = int(np.argmax(score))
-    if best == 0 or score[best] <= ZERO_MARGIN * score[0]:  # staying put (registration right) not clearly beaten
+    if best == 0 or score[best] <= p.stay_margin * score[0]:  # staying put (the registration) not clearly beaten
         return None
     fine = seg[:: max(1, seg.size // (4 * VOTE_A))]
     t = _icp(fa[fine], depth_a[fine], cand[best][None], np.full(3, p.fine_rel), tree_b, fb, nb, T)[0][0]
@@ -287,7 +288,7 @@ def _segment_fit(seg: np.ndarray, tracks_a: np.ndarray, depth_a: np.ndarray, tre
     gap = dist / (np.sqrt(T) * depth_a[seg])
     inl = gap <= p.inlier_rel
     normal, n = nb[nn[inl]], max(int(inl.sum()), 1)  # b's surface where the inliers land: pins every direction?
-    if n < p.min_support or n * np.linalg.eigvalsh(normal.T @ normal / n)[0] < p.min_information:
+    if n < p.min_support or np.linalg.eigvalsh(normal.T @ normal / n)[0] < p.min_normal_spread:
         return None
     return t, gap, nn
 
