@@ -26,7 +26,7 @@ def run_demo(out: Path) -> dict:
     n = export_tum(run_dir, out / "poses_tum.txt")
     method = rs.params["register"].method
     print(f"\nLongDPM demo ({rs.params['predict'].predictor} predictor, {method} registration), "
-          "camera poses vs ground truth:")
+          "metrics vs ground truth:")
     print(format_metrics(metrics))
     print(f"\n{n} poses in {out / 'poses_tum.txt'}; peak RSS {summary['peak_rss_mb']:.0f} MB")
     print(f"Foxglove: open {run_dir / 'fuse/video/world.mcap'} with layout workflows/layouts/world.json;"
