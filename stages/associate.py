@@ -24,6 +24,9 @@ from stages.geometry.tracklets import AssociationParams, associate_tracklets, se
 from stages.register import read_pair_sim3
 
 TRACK_ID_CHUNK_SHIFT = 32
+ICP_PARAMS = ("search_rel", "inlier_rel", "fine_rel", "min_support", "min_normal_spread", "min_support_frac",
+              "stay_margin", "vote_peaks", "segment_radius_rel", "segment_motion_rel")
+"""Params of association's per-region ICP compensation, used only with ``compensate``."""
 
 
 def local_track_id(chunk: int, pixel: np.ndarray) -> np.ndarray:
@@ -65,6 +68,13 @@ class AssociateParams(AssociationParams):
     """...and the static residual of the overlap's first frame (its still pixels as both chunks predict them, which
     the refinement does not fit) may grow by at most this fraction: several objects misplaced alike would
     otherwise pass the held-out test while pulling the whole chunk off the static world."""
+
+    def hashed(self) -> dict:
+        # Only what changes results: nothing else when disabled, no ICP knobs while the compensation is off.
+        if not self.enabled:
+            return {"enabled": False}
+        d = super().hashed()
+        return d if self.compensate else {k: v for k, v in d.items() if k not in ICP_PARAMS}
 
 
 def _own_depth(points_ref: np.ndarray) -> np.ndarray:

@@ -25,3 +25,14 @@ def test_static_guard_refuses_a_refinement_that_moves_the_still_world():
     moved_b = noisy_b.copy()
     moved_b[:400] += 0.5
     assert AssociateStage._static_guard(near, S_static, still, moved_b, np.arange(400), 6.0, 0.2).used
+
+
+def test_fingerprint_hashes_only_what_changes_results():
+    from stages.associate import ICP_PARAMS, AssociateParams
+
+    assert set(ICP_PARAMS) <= set(AssociateParams.model_fields)
+    base = AssociateParams()
+    assert AssociateParams(search_rel=0.3).hashed() == base.hashed()               # ICP off: not hashed
+    assert AssociateParams(compensate=True, search_rel=0.3).hashed() != AssociateParams(compensate=True).hashed()
+    assert AssociateParams(gate_rel=0.05).hashed() != base.hashed()
+    assert AssociateParams(enabled=False, gate_rel=0.05).hashed() == AssociateParams(enabled=False).hashed()
