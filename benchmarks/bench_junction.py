@@ -3,8 +3,9 @@
     .venv/bin/python benchmarks/bench_junction.py [--size 518] [--scene kubric] [--repeats 7] [--out DIR]
 
 Synthesises a 28-frame log (two chunks of L=16, O=4), runs the pipeline once, then times on arrays already in
-memory: seeding both chunks, association, refinement and the boundary continuity of the linked tracklets
-(medians over repeats). Also prints the associate and fuse stage wall times of a fresh run (I/O included).
+memory, on the stage's own path (``stages.geometry.tracklet_priors``): seeding both chunks, association (the
+shared-frame prior, ray compression, gates, assignment), refinement and the boundary continuity of the linked
+tracklets (medians over repeats). Also prints the associate and fuse stage wall times of a fresh run (I/O included).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def main() -> None:
     from stages.associate import AssociateParams, _own_depth, local_track_id
     from stages.geometry.continuation import TrackAssembler
     from stages.geometry.refine import refine_alignment
-    from stages.geometry.tracklets import associate_tracklets, seed_tracklets
+    from stages.geometry.tracklet_priors import associate_seeds, seed_side
     from stages.io.pointmaps import read_cameras, read_pointmaps
     from stages.register import read_pair_sim3
     from stages.synth.writer import synthesize
@@ -51,7 +52,7 @@ def main() -> None:
           f"fuse {st['fuse']['seconds']:.3f} s for {28} frames")
     p = AssociateParams()
     sa, sb, times = 0, 12, list(range(12, 16))
-    ma = read_pointmaps(run_dir / "predict/chunk-00000/pointmaps.mcap", {(sa, t) for t in [sa, *times]})
+    ma = read_pointmaps(run_dir / "predict/chunk-00000/pointmaps.mcap", {(sa, t) for t in [sa, *times]} | {(sb, sb)})
     mb = read_pointmaps(run_dir / "predict/chunk-00001/pointmaps.mcap", {(sb, t) for t in times})
     S = read_pair_sim3(run_dir / "register/pair-00000/pair.parquet")
     H, W = ma[(sa, sa)][1].shape
@@ -65,15 +66,13 @@ def main() -> None:
     parts: dict[str, list[float]] = {"seed": [], "associate": [], "refine": [], "boundary": [], "total": []}
     for _ in range(args.repeats):
         t0 = time.perf_counter()
-        seeds = []
-        for tr, c, d in ((tr_a, ca, da), (tr_b_own, cb, db)):
-            valid = np.isfinite(tr).all(axis=(1, 2)) & (d > 0)
-            disp = np.linalg.norm(tr - tr[:, :1], axis=2).max(axis=1) / np.where(d > 0, d, 1)
-            seeds.append(seed_tracklets(c.mean(1).reshape(H, W), disp.reshape(H, W), valid.reshape(H, W), p))
-        (ia, ra), (ib, rb) = seeds
+        ia, ra, _ = seed_side(tr_a, ca, da, (H, W), p, p.min_region_share)
+        ib, rb, _ = seed_side(tr_b_own, cb, db, (H, W), p, p.min_region_share)
         t1 = time.perf_counter()
-        tr_b = S.apply(tr_b_own[ib].reshape(-1, 3)).reshape(-1, len(times), 3)
-        m = associate_tracklets(tr_a[ia], tr_b, da[ia], db[ib] * S.scale, ra, rb, p)
+        tr_b_all = S.apply(tr_b_own.reshape(-1, 3)).reshape(tr_b_own.shape)
+        tr_b = tr_b_all[ib]
+        m = associate_seeds(tr_a[ia], tr_b, da[ia], db[ib] * S.scale, ra, rb, ma[(sb, sb)][0].reshape(-1, 3),
+                            tr_b_all[:, 0], p, p.ray_noise_ratio)
         t2 = time.perf_counter()
         pa, pb = ia[m.ia], ib[m.ib]
         unit = float(np.median(da[da > 0]))

@@ -19,8 +19,8 @@ from schemas.pairs import overlap
 from schemas.tables import column, make_table, read_table, write_table
 from stages.geometry.refine import Refinement, refine_alignment
 from stages.geometry.sim3 import Sim3
-from stages.geometry.tracklet_priors import blob_area, ray_compress, shared_frame_offsets
-from stages.geometry.tracklets import AssociationParams, associate_tracklets, seed_stride, seed_tracklets
+from stages.geometry.tracklet_priors import associate_seeds, seed_side
+from stages.geometry.tracklets import AssociationParams, seed_stride
 from stages.register import read_pair_sim3
 
 TRACK_ID_CHUNK_SHIFT = 32
@@ -122,35 +122,15 @@ class AssociateStage(Stage):
         conf_a = np.stack([maps_a[(sa, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
         conf_b = np.stack([maps_b[(sb, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
         depth_a, depth_b_own = _own_depth(maps_a[(sa, sa)][0]), _own_depth(maps_b[(sb, sb)][0])
-        seeds, regions, moving = [], [], []
-        for tr, conf, depth in ((tr_a, conf_a, depth_a), (tr_b_own, conf_b, depth_b_own)):
-            valid = np.isfinite(tr).all(axis=(1, 2)) & np.isfinite(conf).all(axis=1) & (depth > 0)
-            disp = np.linalg.norm(tr - tr[:, :1], axis=2).max(axis=1)
-            disp_rel = np.where(valid, disp / np.where(depth > 0, depth, 1.0), 0.0)
-            idx, reg_lab = seed_tracklets(conf.mean(axis=1).reshape(H, W), disp_rel.reshape(H, W),
-                                          valid.reshape(H, W), p)
-            keep = blob_area(disp_rel.reshape(H, W) > p.min_displacement_rel)[idx] >= p.min_region_share * H * W
-            idx, reg_lab = idx[keep], reg_lab[keep]
-            seeds.append(idx)
-            regions.append(reg_lab)
-            moving.append(np.flatnonzero(disp_rel > p.min_displacement_rel))
+        ia_seeds, ra, moving_a = seed_side(tr_a, conf_a, depth_a, (H, W), p, p.min_region_share)
+        ib_seeds, rb, moving_b = seed_side(tr_b_own, conf_b, depth_b_own, (H, W), p, p.min_region_share)
         tr_b = S_static.apply(tr_b_own.reshape(-1, 3)).reshape(tr_b_own.shape)
-        (ia_seeds, ib_seeds), (ra, rb) = seeds, regions
-        # Compare in ray-compressed coordinates (chunk a's frame is its first camera, the rays' origin).
-        ref = float(np.median(np.linalg.norm(tr_a[ia_seeds, 0], axis=1))) if len(ia_seeds) else 1.0
-        squash = lambda x: ray_compress(x, ref, p.ray_noise_ratio)  # noqa: E731
-        d_a = depth_a[ia_seeds]
-        d_b = depth_b_own[ib_seeds] * S_static.scale
-        tr_a_seeds = tr_a[ia_seeds]
-        if p.shared_frame_prior and len(ia_seeds):
-            tr_a_seeds = tr_a_seeds + shared_frame_offsets(tr_a_seeds[:, 0], maps_a[(sb, sb)][0].reshape(-1, 3),
-                                                           tr_b[:, 0], squash)[:, None]
-        m = associate_tracklets(squash(tr_a_seeds), squash(tr_b[ib_seeds]),
-                                d_a * (ref / np.maximum(d_a, 1e-12)) ** (1 - 1 / p.ray_noise_ratio),
-                                d_b * (ref / np.maximum(d_b, 1e-12)) ** (1 - 1 / p.ray_noise_ratio), ra, rb, p)
+        shared_in_a = maps_a[(sb, sb)][0].reshape(-1, 3) if p.shared_frame_prior else None
+        m = associate_seeds(tr_a[ia_seeds], tr_b[ib_seeds], depth_a[ia_seeds], depth_b_own[ib_seeds] * S_static.scale,
+                            ra, rb, shared_in_a, tr_b[:, 0], p, p.ray_noise_ratio)
         pa, pb = ia_seeds[m.ia], ib_seeds[m.ib]
         self._write(ctx, a, b, ia_seeds, ib_seeds, ra, rb, pa, pb,
-                    seed_stride(max(len(moving[0]), len(moving[1])), p.max_seeds), m)
+                    seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m)
         cams = {}
         for c in (a, b):
             frames, _, T, _ = read_cameras(ctx.input("predict", f"chunk-{c:05d}", "cameras.parquet"))
@@ -163,7 +143,7 @@ class AssociateStage(Stage):
                              min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel, margin=p.refine_margin,
                              unit=unit)
         if r.used:
-            r = self._static_guard(r, S_static, maps_a[(sb, sb)][0].reshape(-1, 3), tr_b_own[:, 0], moving[1],
+            r = self._static_guard(r, S_static, maps_a[(sb, sb)][0].reshape(-1, 3), tr_b_own[:, 0], moving_b,
                                    unit, p.refine_static_tolerance)
         self._write_refinement(ctx, reg_level, reg_reason, p.refine, r)
         return {"enabled": True, "seeds_a": int(len(ia_seeds)), "seeds_b": int(len(ib_seeds)),

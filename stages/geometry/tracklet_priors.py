@@ -56,3 +56,38 @@ def blob_area(mask: np.ndarray) -> np.ndarray:
     area = stats[:, cv2.CC_STAT_AREA].copy()
     area[0] = 0
     return area[lab.reshape(-1)]
+
+
+def seed_side(tracks: np.ndarray, conf: np.ndarray, depth: np.ndarray, hw: tuple[int, int], p, min_region_share: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seeds of one chunk's reference frame over the overlap: (seed pixels (n,), their regions (n,), every moving
+    pixel (k,)). ``tracks`` (P, T, 3) and ``conf`` (P, T) over the overlap, ``depth`` (P,) own depths, all in the
+    chunk's frame; ``p`` the AssociationParams; blobs under ``min_region_share`` of the image seed nothing."""
+    from stages.geometry.tracklets import seed_tracklets
+
+    H, W = hw
+    valid = np.isfinite(tracks).all(axis=(1, 2)) & np.isfinite(conf).all(axis=1) & (depth > 0)
+    disp = np.linalg.norm(tracks - tracks[:, :1], axis=2).max(axis=1)
+    disp_rel = np.where(valid, disp / np.where(depth > 0, depth, 1.0), 0.0)
+    idx, region = seed_tracklets(conf.mean(axis=1).reshape(H, W), disp_rel.reshape(H, W), valid.reshape(H, W), p)
+    moving = disp_rel > p.min_displacement_rel
+    keep = blob_area(moving.reshape(H, W))[idx] >= min_region_share * H * W
+    return idx[keep], region[keep], np.flatnonzero(moving)
+
+
+def associate_seeds(tr_a: np.ndarray, tr_b: np.ndarray, depth_a: np.ndarray, depth_b: np.ndarray,
+                    region_a: np.ndarray, region_b: np.ndarray, shared_in_a: np.ndarray | None,
+                    shared_in_b: np.ndarray, p, kappa: float):
+    """Association of seed tracklets tr_a (n, T, 3) and tr_b (m, T, 3), both in chunk a's frame (its first camera at
+    the origin), own depths in a's units: the shared-frame prior moves a's tracklets (``shared_in_a`` None: no prior;
+    see :func:`shared_frame_offsets`), then both are compared ray-compressed by ``kappa``
+    (``stages.geometry.tracklets.associate_tracklets``)."""
+    from stages.geometry.tracklets import associate_tracklets
+
+    ref = float(np.median(np.linalg.norm(tr_a[:, 0], axis=1))) if len(tr_a) else 1.0
+    squash = lambda x: ray_compress(x, ref, kappa)  # noqa: E731
+    if shared_in_a is not None and len(tr_a):
+        tr_a = tr_a + shared_frame_offsets(tr_a[:, 0], shared_in_a, shared_in_b, squash)[:, None]
+    # a depth maps like a range: the compressed frame's lateral scale at that depth
+    depth_c = lambda d: d * (ref / np.maximum(d, 1e-12)) ** (1 - 1 / kappa)  # noqa: E731
+    return associate_tracklets(squash(tr_a), squash(tr_b), depth_c(depth_a), depth_c(depth_b), region_a, region_b, p)
