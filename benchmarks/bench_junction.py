@@ -81,7 +81,7 @@ def main() -> None:
                              min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel,
                              margin=p.refine_margin, unit=unit)
         t3 = time.perf_counter()
-        asm = TrackAssembler([(0, 15), (12, 27)], 4, 1.0, blend=True)
+        asm = TrackAssembler([(0, 15), (12, 27)], 4, 1.0)
         pos_a = np.repeat(tr_a[ia][:, :1], 16, axis=1)
         asm.add(0, local_track_id(0, ia), pos_a, np.ones(pos_a.shape[:2]), (np.zeros(0, int),) * 2)
         pos_b = np.repeat(tr_b[:, :1], 16, axis=1)

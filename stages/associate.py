@@ -188,8 +188,3 @@ class AssociateStage(Stage):
             "n_regions": [r.n_regions], "heldout_static": [r.heldout_static], "heldout_refined": [r.heldout_refined],
             "scale": [S.scale], "quat_xyzw": S.quat_xyzw[None], "translation": np.asarray(S.t)[None]}))
 
-
-def read_fused_pair(path) -> Sim3:
-    """The S_a_b fuse chains, from a committed refinement.parquet."""
-    t = read_table(path, "refinement")
-    return Sim3.from_quat(column(t, "scale")[0], column(t, "quat_xyzw")[0], column(t, "translation")[0])

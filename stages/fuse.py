@@ -26,12 +26,11 @@ from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import CAMERA_FRAME, WORLD_FRAME
 from schemas.mcap_io import McapArtifactWriter
-from schemas.tables import make_table, pose_columns, write_table
-from schemas.tables import column, read_table
-from stages.associate import local_track_id, read_fused_pair
+from schemas.tables import column, make_table, pose_columns, read_table, write_table
+from stages.associate import local_track_id
 from stages.geometry.continuation import TrackAssembler
 from stages.geometry.fusion import chain_to_world, frame_owner
-from stages.geometry.sim3 import Sim3
+from stages.io.transforms import read_sim3s
 
 
 class FuseParams(StageParams):
@@ -75,11 +74,10 @@ class FuseStage(Stage):
         p: FuseParams = ctx.params
         times, frames, ranges = chunk_ranges(ctx)
         K_chunks = len(ranges)
-        S_world = chain_to_world([read_fused_pair(ctx.input("associate", f"pair-{k:05d}", "refinement.parquet"))
-                                  for k in range(K_chunks - 1)])
+        S_world = chain_to_world([read_sim3s(ctx.input("associate", f"pair-{k:05d}", "refinement.parquet"),
+                                             "refinement")[0] for k in range(K_chunks - 1)])
         seeds, links, ids = self._seed_graph(ctx, K_chunks)
-        # Only linked tracks blend, so without association nothing does.
-        tracks = TrackAssembler(ranges, p.boundary_window, p.lambda_sm, blend=True)
+        tracks = TrackAssembler(ranges, p.boundary_window, p.lambda_sm)
         samples: list[dict] = []
         static_map = VoxelMap(p.static_map_points)
         owner = frame_owner(ranges, len(times), p.frame_source)
@@ -101,7 +99,8 @@ class FuseStage(Stage):
                 pos = np.stack([S_world[k].apply(P.reshape(-1, 3)[nodes]) for P, _ in ref], axis=1)
                 conf = np.stack([C.reshape(-1)[nodes] for _, C in ref], axis=1)
                 samples += tracks.add(k, ids[k], pos, conf, links[k - 1] if k else (np.zeros(0, int),) * 2)
-                src = {f.log_time_ns: f for f in log.read_frames(int(times[min(mine[0], s_k)]), int(times[mine[-1]]))}
+                # from s_k, not the first owned frame: the static map takes the reference frame's colours
+                src = {f.log_time_ns: f for f in log.read_frames(int(times[s_k]), int(times[mine[-1]]))}
                 static_map.add_chunk(S_world[k], ref, src.get(int(times[s_k])))
                 for f in mine:
                     j, lt = row[int(f)], int(times[f])
@@ -125,7 +124,7 @@ class FuseStage(Stage):
                     w.protobuf(topics.WORLD_IMAGE, fx.compressed_image(jpg.tobytes(), "jpeg", CAMERA_FRAME, lt), lt)
                 ctx.progress.advance()
             samples += tracks.finish()
-            table = track_table(samples, times, seeds_dynamic=True)
+            table = track_table(samples, times)
             self._write_scene(w, table, T_world_cam, static_map, int(times[0]), p.track_preview)
         ctx.progress.finish()
         write_table(ctx.out / "tracks.parquet", table)
@@ -143,15 +142,17 @@ class FuseStage(Stage):
         """Per chunk: seed pixels (its reference frame's), their global ids, and per junction the matched rows."""
         from stages.geometry.continuation import global_track_ids
 
-        per_chunk: list[set] = [set() for _ in range(K)]
+        per_chunk: list[list[np.ndarray]] = [[] for _ in range(K)]
         matches = []
         for k in range(K - 1):
             sd = read_table(ctx.input("associate", f"pair-{k:05d}", "seeds.parquet"), "seeds")
-            for c, px in zip(column(sd, "chunk").astype(int), column(sd, "pixel").astype(np.int64)):
-                per_chunk[c].add(int(px))
+            chunk, pixel = column(sd, "chunk").astype(int), column(sd, "pixel").astype(np.int64)
+            for c in (k, k + 1):
+                per_chunk[c].append(pixel[chunk == c])
             m = read_table(ctx.input("associate", f"pair-{k:05d}", "matches.parquet"), "matches")
             matches.append((column(m, "pixel_a").astype(np.int64), column(m, "pixel_b").astype(np.int64)))
-        seeds = [np.array(sorted(s), dtype=np.int64) for s in per_chunk]
+        # A chunk's seeds are the union of its seeds in both of its pairs (sorted, for searchsorted below).
+        seeds = [np.unique(np.concatenate(s)) if s else np.zeros(0, np.int64) for s in per_chunk]
         local = [local_track_id(k, seeds[k]) for k in range(K)]
         all_nodes = np.concatenate(local) if K else np.zeros(0, np.int64)
         g = global_track_ids(all_nodes, [(local_track_id(k, a), local_track_id(k + 1, b))
@@ -178,22 +179,16 @@ class FuseStage(Stage):
         w.protobuf(topics.WORLD_STATIC_MAP, fx.point_cloud(pts, rgb, WORLD_FRAME, lt0), lt0)
 
 
-def read_chunk_to_world(path) -> list[Sim3]:
-    """S_world_chunk of every chunk from a committed chunk_to_world.parquet."""
-    t = read_table(path, "chunk_to_world")
-    return [Sim3.from_quat(s, q, x) for s, q, x in zip(column(t, "scale"), column(t, "quat_xyzw"),
-                                                       column(t, "translation"))]
-
-
-def track_table(samples: list[dict], times: np.ndarray, seeds_dynamic: bool):
-    """The tracks table from assembled samples, sorted by (track_id, frame) so one track is one contiguous run."""
+def track_table(samples: list[dict], times: np.ndarray):
+    """The tracks table from assembled samples, sorted by (track_id, frame) so one track is one contiguous run.
+    Every sample is ``dynamic``: tracks are built from association's moving seeds only."""
     cols = {k: np.concatenate([s[k] for s in samples]) if samples else np.zeros((0, 3) if k == "xyz_world" else 0)
             for k in ("track_id", "frame", "xyz_world", "confidence", "chunk")}
     order = np.lexsort((cols["frame"], cols["track_id"]))
     cols = {k: v[order] for k, v in cols.items()}
     frames = cols["frame"].astype(np.int64)
     return make_table("tracks", {**cols, "log_time_ns": times[frames] if len(frames) else np.zeros(0, np.int64),
-                                 "dynamic": np.full(len(frames), seeds_dynamic)})
+                                 "dynamic": np.ones(len(frames), bool)})
 
 
 class VoxelMap:

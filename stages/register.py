@@ -15,9 +15,10 @@ from schemas import topics
 from schemas.frames import chunk_frame
 from schemas.mcap_io import McapArtifactWriter
 from schemas.pairs import overlap
-from schemas.tables import column, make_table, read_table, write_table
+from schemas.tables import make_table, write_table
 from stages.geometry.overlap_registration import OverlapEvidence, PairRegistration, RegistrationParams, register_pair
 from stages.geometry.sim3 import Sim3
+from stages.io.transforms import read_sim3s
 
 ANCHOR_RGB = np.array([40, 200, 60], np.uint8)
 SUPPORT_RGB = np.array([230, 40, 40], np.uint8)
@@ -35,8 +36,7 @@ def pair_row(index: int, a: int, b: int, n_frames: int, r: PairRegistration) -> 
 
 def read_pair_sim3(path) -> Sim3:
     """S_a_b from a committed pair.parquet."""
-    t = read_table(path, "pair_transforms")
-    return Sim3.from_quat(column(t, "scale")[0], column(t, "quat_xyzw")[0], column(t, "translation")[0])
+    return read_sim3s(path, "pair_transforms")[0]
 
 
 class RegisterStage(Stage):

@@ -58,7 +58,7 @@ def test_assembled_track_hands_over_at_the_junction_without_a_jump_and_unlinked_
     pos_a = np.stack([truth(t_a), truth(t_a) + [0, 3, 0]])       # track 0 linked, track 1 (a fragment) not
     pos_b = truth(t_b)[None] + [0.05, 0, 0]                      # chunk b misplaces it by 5 cm
     for blend in (False, True):
-        asm = TrackAssembler(ranges, window=4, lambda_sm=1.0, blend=blend)
+        asm = TrackAssembler(ranges, window=4 if blend else 0, lambda_sm=1.0)
         assert asm.add(0, np.array([10, 11]), pos_a, np.ones((2, 8)), (np.zeros(0, int),) * 2) == []
         out = asm.add(1, np.array([10]), pos_b, np.ones((1, 8)), (np.array([0]), np.array([0]))) + asm.finish()
         ids = np.concatenate([o["track_id"] for o in out])

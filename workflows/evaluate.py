@@ -32,7 +32,7 @@ def boundary_jump(run_dir: str | Path) -> float:
 
     Needs no ground truth; in world units (the first chunk's arbitrary scale).
     """
-    from stages.fuse import read_chunk_to_world
+    from stages.io.transforms import read_sim3s
     from stages.io.pointmaps import read_cameras
 
     store = RunStore(run_dir)
@@ -40,7 +40,7 @@ def boundary_jump(run_dir: str | Path) -> float:
     n = len(chunks)
     if n < 2:
         return 0.0
-    S_world = read_chunk_to_world(store.output("fuse", "video", "chunk_to_world.parquet"))
+    S_world = read_sim3s(store.output("fuse", "video", "chunk_to_world.parquet"), "chunk_to_world")
     placed = []
     for k in range(n):
         frames, _, T, _ = read_cameras(store.output("predict", f"chunk-{k:05d}", "cameras.parquet"))

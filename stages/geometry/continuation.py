@@ -109,12 +109,13 @@ class TrackAssembler:
     """Builds global trajectories chunk by chunk (memory: two chunks' seed tracklets).
 
     Every chunk contributes its seed tracklets (reference-frame pixels) over its frames. A tracklet linked to the
-    next chunk's ends at the junction frame h and its partner continues from h + 1; with ``blend`` the window of
-    eq. 8 around h is replaced by the boundary-continuity solution. Unlinked tracklets run over their whole chunk.
+    next chunk's ends at the junction frame h and its partner continues from h + 1; the ``window`` frames around h
+    are replaced by the boundary-continuity solution of eq. 8 (0: a hard switch). Unlinked tracklets run over their
+    whole chunk.
     """
 
-    def __init__(self, ranges: list[tuple[int, int]], window: int, lambda_sm: float, blend: bool):
-        self.ranges, self.window, self.lambda_sm, self.blend = ranges, window, lambda_sm, blend
+    def __init__(self, ranges: list[tuple[int, int]], window: int, lambda_sm: float):
+        self.ranges, self.window, self.lambda_sm = ranges, window, lambda_sm
         self._prev: dict | None = None
 
     def add(self, k: int, ids: np.ndarray, pos: np.ndarray, conf: np.ndarray,
@@ -131,7 +132,7 @@ class TrackAssembler:
             h = junction_frame(self.ranges[prev["k"]], self.ranges[k])
             prev["end"][ra] = h
             cur["start"][rb] = h + 1
-            if self.blend and len(ra) and self.window > 0:
+            if len(ra) and self.window > 0:
                 self._blend(prev, cur, ra, rb, h)
             out.append(self._samples(prev))
         self._prev = cur
