@@ -53,22 +53,22 @@ class DenseTracker:
     """Reads one run's chunking, fused chunk-to-world transforms, matches and point maps (a few chunks cached)."""
 
     def __init__(self, run_dir: str | Path, cache_chunks: int = 3):
-        from stages.fuse import read_chunk_to_world
+        from stages.associate import AssociateParams
+        from stages.fuse import FuseParams
+        from stages.io.transforms import read_sim3s
         from stages.io.chunks import read_chunking
 
         self.store = RunStore(run_dir)
         info = self.store.read_run_info()
         config = info["config"]
-        self.track_every = int(config["predict"].get("track_every", 0))
-        self.assoc = bool(config["associate"].get("enabled", True))
-        fuse = config["fuse"]
-        self.seed_radius_rel = float(fuse.get("handover_seed_radius_rel", 0.05))
-        self.nn_radius_rel = float(fuse.get("handover_nn_radius_rel", 0.05))
-        self.window = int(fuse.get("boundary_window", 4))
-        self.lambda_sm = float(fuse.get("lambda_sm", 1.0))
+        self.track_every = int(config["predict"]["track_every"])
+        self.assoc = AssociateParams(**config["associate"]).enabled
+        fuse = FuseParams(**config["fuse"])
+        self.seed_radius_rel, self.nn_radius_rel = fuse.handover_seed_radius_rel, fuse.handover_nn_radius_rel
+        self.window, self.lambda_sm = fuse.boundary_window, fuse.lambda_sm
         self.times, _, self.ranges = read_chunking(self.store.output("chunk", "video", "frames.parquet"),
                                                    self.store.output("chunk", "video", "chunks.parquet"))
-        self.S_world = read_chunk_to_world(self.store.output("fuse", "video", "chunk_to_world.parquet"))
+        self.S_world = read_sim3s(self.store.output("fuse", "video", "chunk_to_world.parquet"), "chunk_to_world")
         poses = read_table(self.store.output("fuse", "video", "poses.parquet"), "poses")
         self.cam_centre = poses_from_columns(poses)[:, :3, 3]
         self._cache: OrderedDict[int, dict] = OrderedDict()
@@ -110,11 +110,10 @@ class DenseTracker:
     def matched_seeds(self, pair: int) -> tuple[np.ndarray, np.ndarray]:
         """(pixel_a, pixel_b) of the junction's matches (empty when association is disabled)."""
         if pair not in self._matches:
-            path = self.store.output("associate", f"pair-{pair:05d}", "matches.parquet")
-            if not self.assoc or not path.exists():
+            if not self.assoc:
                 self._matches[pair] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
             else:
-                t = read_table(path, "matches")
+                t = read_table(self.store.output("associate", f"pair-{pair:05d}", "matches.parquet"), "matches")
                 self._matches[pair] = (column(t, "pixel_a").astype(np.int64), column(t, "pixel_b").astype(np.int64))
         return self._matches[pair]
 
@@ -140,14 +139,14 @@ class DenseTracker:
             stop = end if end <= e_k else junction_frame(self.ranges[k], self.ranges[b])
             for t in range(t0, stop + 1):
                 out[t - f, alive] = self._world(k, src, t)[pix[alive]]
+            # chunk k's own positions at the handover frame, taken before the previous junction's blend
+            x_h = np.where(alive[:, None], out[stop - f], np.nan)
             if pending is not None:
                 self._blend(out, f, *pending)
                 pending = None
             if stop == end:
                 break
             h, s_b = stop, self.ranges[b][0]
-            x_h = np.full((P, 3), np.nan)
-            x_h[alive] = self._world(k, src, h)[pix[alive]]
             pa, pb = self.matched_seeds(k)
             dense_b = self._world(b, s_b, h)
             depth = np.linalg.norm(x_h - self.cam_centre[h], axis=1)

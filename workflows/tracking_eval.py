@@ -116,6 +116,15 @@ def snippet_metrics(tracker, gts: GtCache, length: int) -> tuple[TrackingError, 
     total = cross = within = TrackingError(0.0, 0, 0.0, 0, 0.0, 0.0)
     hops = {"crossing": 0, BY_ASSOCIATION: 0, BY_RULE: 0, ENDED: 0, "id_denominator": 0, "id_correct": 0,
             "id_switches": 0, "id_continued": 0}
+    trees: dict[int, tuple[np.ndarray, cKDTree]] = {}
+
+    def frame_keys(frame: int) -> tuple[np.ndarray, cKDTree]:
+        """A reference frame's identity keys and their KD-tree, built once: many snippets cross each junction."""
+        if frame not in trees:
+            g = gts.get([frame])[0]
+            keys = _identity_keys(g, g)
+            trees[frame] = (keys, cKDTree(keys))
+        return trees[frame]
     for f in tracker.snippet_starts(length):
         track = tracker.track(f, length)
         gt = gts.get(list(range(f, f + length)))
@@ -127,20 +136,21 @@ def snippet_metrics(tracker, gts: GtCache, length: int) -> tuple[TrackingError, 
         else:
             within = within + e
         alive = np.ones(dynamic.size, bool)
-        dyn = dynamic.reshape(-1)
-        tol = tolerance(gt[0])
+        rows = np.flatnonzero(dynamic.reshape(-1))
+        tol = tolerance(gt[0])[rows]
         for hop in track.hops:
             hops["crossing"] += int(alive.sum())
             for how in (BY_ASSOCIATION, BY_RULE):
                 hops[how] += int((alive & (hop.how == how)).sum())
             hops[ENDED] += int((alive & (hop.how == ENDED)).sum())
             alive = hop.pixel >= 0
-            g_b = gts.get([hop.source_b])[0]
-            rows = np.flatnonzero(dyn)
-            has = partner_exists(gt[0], rows, g_b, np.arange(dyn.size), tol[rows])
-            cont = hop.pixel[rows] >= 0
-            ok = np.zeros(len(rows), bool)
-            ok[cont] = same_point(gt[0], rows[cont], g_b, hop.pixel[rows][cont], tol[rows][cont])
+            keys_b, tree_b = frame_keys(hop.source_b)
+            ka = _identity_keys(gt[0], gts.get([hop.source_b])[0])[rows]
+            has = tree_b.query(ka, k=1)[0] <= tol          # the point is visible in b's reference frame
+            v = hop.pixel[rows]
+            cont = v >= 0
+            ok = np.zeros(len(rows), bool)                   # continued onto that very point
+            ok[cont] = np.linalg.norm(ka[cont] - keys_b[v[cont]], axis=1) <= tol[cont]
             hops["id_denominator"] += int(has.sum())
             hops["id_correct"] += int((ok & has).sum())
             hops["id_continued"] += int(cont.sum())
