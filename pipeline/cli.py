@@ -43,6 +43,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", choices=["auto", "on", "off"], default="auto")
     _add_run_args(p)
 
+    p = sub.add_parser("batch", help="run many logs into one store on Dask (nightly archives)")
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help=".mcap files, directories (recursive *.mcap) or globs")
+    p.add_argument("--store", required=True, metavar="STORE", help="store folder: one run directory per video")
+    p.add_argument("--workers", type=int, help="local Dask workers (default: one per core)")
+    p.add_argument("--gpu-workers", type=int, help="of those, workers declaring GPU=1 (default: 1 when CUDA is "
+                   "present and a predictor needs it, else 0)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="use an existing Dask cluster instead")
+    p.add_argument("--device", default="cpu", help="torch device for model predictors on GPU workers (not hashed)")
+    p.add_argument("--summary-json", metavar="FILE", help="write the batch summary (per video status, error, stages)")
+    p.add_argument("--progress", choices=["auto", "on", "lines", "off"], default="auto",
+                   help="auto: a bar on a terminal, plain lines with counts and ETA otherwise")
+    p.add_argument("--dashboard", action="store_true", help="start the Dask dashboard (needs bokeh) and print its address")
+    p.add_argument("--no-eval", action="store_true", help="skip metrics for logs with ground truth")
+    _add_run_args(p)
+
     p = sub.add_parser("status", help="fresh / stale / missing per stage, with the cause")
     p.add_argument("run_dir")
     p.add_argument("--json", action="store_true")
@@ -136,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted: committed units are kept; rerun the same command to resume", file=sys.stderr)
         return 130
     except Exception:  # noqa: BLE001 - internal failure: keep the traceback, point to it
-        log_dir = Path(getattr(args, "out", None) or getattr(args, "run_dir", None) or tempfile.gettempdir())
+        log_dir = Path(getattr(args, "out", None) or getattr(args, "run_dir", None) or getattr(args, "store", None)
+                       or tempfile.gettempdir())
         if not log_dir.is_dir():
             log_dir = Path(tempfile.gettempdir())
         log_dir = log_dir / "logs" if log_dir.name != "logs" else log_dir
@@ -168,6 +184,26 @@ def cmd_run(args) -> int:
 
         write_text_atomic(args.summary_json, json.dumps(summary, indent=2))
     return 0
+
+
+def cmd_batch(args) -> int:
+    from workflows.batch import BatchOptions, run_batch
+
+    opts = BatchOptions(store=Path(args.store), workers=args.workers, gpu_workers=args.gpu_workers,
+                        scheduler=args.scheduler, config=args.config, overrides=tuple(args.overrides),
+                        device=args.device, progress=args.progress, dashboard=args.dashboard,
+                        evaluate=not args.no_eval)
+    summary = run_batch(args.inputs, opts)
+    if args.summary_json:
+        from pipeline.atomic import write_text_atomic
+
+        write_text_atomic(args.summary_json, json.dumps(summary, indent=2))
+    for name in summary["failed"]:
+        print(f"failed: {name}: {summary['videos'][name]['error']}", file=sys.stderr)
+    ok = len(summary["videos"]) - len(summary["failed"])
+    print(f"{ok} ok, {len(summary['failed'])} failed; {summary['executed']} units executed, {summary['cached']} "
+          f"reused in {summary['wall_seconds']:.1f} s; report {summary['reports']['markdown']}")
+    return 1 if summary["failed"] else 0
 
 
 def cmd_status(args) -> int:
@@ -285,6 +321,6 @@ def cmd_demo(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "status": cmd_status, "export": cmd_export, "eval": cmd_eval, "synth": cmd_synth,
+COMMANDS = {"run": cmd_run, "batch": cmd_batch, "status": cmd_status, "export": cmd_export, "eval": cmd_eval, "synth": cmd_synth,
             "config": cmd_config, "demo": cmd_demo, "bench": cmd_bench,
             "import": cmd_import}

@@ -28,7 +28,7 @@ class ArtifactSpec:
 
 @dataclass(frozen=True)
 class Resources:
-    """What one unit needs; the Dask runner maps these to worker resources."""
+    """What one unit needs; ``longdpm batch`` submits a unit with gpu > 0 to workers declaring ``GPU`` only."""
 
     cpu: int = 1
     gpu: int = 0
@@ -95,6 +95,10 @@ class Stage:
     unit_kind: ClassVar[UnitKind] = "video"
     outputs: ClassVar[dict[str, ArtifactSpec]] = {}
     resources: ClassVar[Resources] = Resources()
+
+    def resources_for(self, params: StageParams, runtime: Runtime) -> Resources:
+        """What one unit needs with these params (a predictor on CUDA needs a GPU; the rest is CPU work)."""
+        return self.resources
 
     def run(self, ctx: StageContext) -> dict[str, Any]:
         """Compute one unit; write every declared output into ``ctx.out``; return extra manifest info."""

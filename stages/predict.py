@@ -8,21 +8,23 @@ import numpy as np
 from pydantic import Field
 
 from pipeline.errors import InputError
-from pipeline.params import StageParams
+from pipeline.params import Runtime, StageParams
 from pipeline.stage import ArtifactSpec, Resources, Stage, StageContext
 from schemas.pairs import required_pairs
 from stages.io.chunks import chunk_ranges
 from stages.predictors.oracle import OracleParams
+from stages.predictors.plugin import PluginParams
 from stages.predictors.rgbd_flow import RgbdFlowParams
 from stages.predictors.torch_model import TorchParams
 from stages.predictors.vdpm import VdpmParams
 
-PredictorName = Literal["oracle", "rgbd-flow", "torch", "vdpm"]
+PredictorName = Literal["oracle", "rgbd-flow", "torch", "vdpm", "plugin"]
 
 
 class PredictParams(StageParams):
     predictor: PredictorName = "oracle"
-    """Local predictor run on each chunk: oracle (synthetic logs), rgbd-flow (RGB-D, no weights), torch, vdpm."""
+    """Local predictor run on each chunk: oracle (synthetic logs), rgbd-flow (RGB-D, no weights), torch, vdpm,
+    plugin (your own class)."""
     oracle: OracleParams = OracleParams()
     """Params of the simulated `oracle` predictor (used when predictor=oracle)."""
     rgbd_flow: RgbdFlowParams = RgbdFlowParams()
@@ -31,6 +33,8 @@ class PredictParams(StageParams):
     """Params of the generic PyTorch point-map model (used when predictor=torch)."""
     vdpm: VdpmParams = VdpmParams()
     """Params of the V-DPM adapter (used when predictor=vdpm)."""
+    plugin: PluginParams = PluginParams()
+    """Your own predictor class (used when predictor=plugin)."""
     preview_points: int = 4000
     """Points per frame in the Foxglove preview cloud of pointmaps.mcap."""
     track_every: int = Field(5, ge=0)
@@ -68,11 +72,27 @@ def make_predictor(params: PredictParams, device: str = "cpu"):
             from stages.predictors.torch_model import TorchPredictor
 
             _PREDICTORS[key] = TorchPredictor(params.torch, device)
-        else:
+        elif params.predictor == "vdpm":
             from stages.predictors.vdpm import VdpmPredictor
 
             _PREDICTORS[key] = VdpmPredictor(params.vdpm, device)
+        else:
+            from stages.predictors import plugin
+
+            _PREDICTORS[key] = plugin.build(params.plugin, device)
     return _PREDICTORS[key]
+
+
+def predictor_resources(params: PredictParams, device: str) -> Resources:
+    """What one chunk's prediction needs: the model predictors need a GPU when they run on CUDA, a plugin says
+    so itself, oracle and rgbd-flow are CPU work."""
+    if params.predictor in ("torch", "vdpm"):
+        return Resources(gpu=1 if device.startswith("cuda") else 0)
+    if params.predictor == "plugin":
+        from stages.predictors.plugin import gpus_needed
+
+        return Resources(gpu=gpus_needed(params.plugin))
+    return Resources()
 
 
 def predictor_requirements(params: PredictParams, source) -> str | None:
@@ -89,6 +109,10 @@ def predictor_requirements(params: PredictParams, source) -> str | None:
                 "or use a model with local weights for monocular logs (--predictor torch or vdpm)")
     if params.predictor in ("torch", "vdpm"):
         params.selected.hashed()  # raises a clear ConfigError when the weights path is unset or missing
+    if params.predictor == "plugin":
+        from stages.predictors.plugin import requirements
+
+        return requirements(params.plugin, source.path)
     return None
 
 
@@ -98,9 +122,11 @@ class PredictStage(Stage):
     Params = PredictParams
     upstream = ("chunk",)
     unit_kind = "chunk"
-    resources = Resources(cpu=1, gpu=1)
     outputs = {"pointmaps": ArtifactSpec("pointmaps.mcap", "mcap", "P_i(t), C_i(t) in the chunk frame + previews"),
                "cameras": ArtifactSpec("cameras.parquet", "parquet", "T_chunk_cam and K per frame")}
+
+    def resources_for(self, params: PredictParams, runtime: Runtime) -> Resources:
+        return predictor_resources(params, runtime.device)
 
     def run(self, ctx: StageContext) -> dict:
         from stages.io.pointmaps import write_prediction

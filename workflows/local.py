@@ -1,9 +1,8 @@
-"""The local runner: plan every unit, execute the stale and missing ones in order, report what happened."""
+"""Setting up a run (source, params, run directory) and running one video in this process."""
 
 from __future__ import annotations
 
 import resource
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -14,8 +13,8 @@ from pipeline.fingerprint import file_sha256
 from pipeline.params import Runtime, SourceParams, StageParams
 from pipeline.plan import PlannedUnit, plan_stage
 from pipeline.progress import Progress
-from pipeline.stage import SourceSpec, StageContext, UnitRef
-from pipeline.store import Manifest, RunStore
+from pipeline.stage import SourceSpec, UnitRef
+from pipeline.store import RunStore
 from workflows.graph import BY_NAME, STAGES, sections
 
 
@@ -84,62 +83,45 @@ def plan_all(rs: RunSetup, n: int | None) -> dict[str, list[PlannedUnit]]:
     return out
 
 
-def execute_unit(rs: RunSetup, pu: PlannedUnit, runtime: Runtime, progress: Progress) -> None:
-    stage = pu.stage
-    params = rs.params[stage.name]
-    with rs.store.staging(stage.name, pu.key) as staged:
-        ctx = StageContext(store=rs.store, source=rs.source, unit=pu.key, index=pu.index, params=params,
-                           runtime=runtime, out=staged, fingerprint=pu.fingerprint, deps=pu.deps, progress=progress)
-        extra = stage.run(ctx) or {}
-        manifest = Manifest(stage=stage.name, unit=pu.key, fingerprint=pu.fingerprint, version=stage.version,
-                            params=pu.hash_input["params"], inputs=pu.hash_input["inputs"],
-                            source=rs.source.identity, outputs=[a.filename for a in stage.outputs.values()],
-                            extra=extra)
-        rs.store.commit(staged, manifest)
+def record_run(rs: RunSetup) -> None:
+    """run.json: the source and resolved config of the latest run (status, eval and export read it)."""
+    rs.store.write_run_info({"source": rs.source.path, "source_sha256": rs.source.sha256,
+                             "topics": rs.source.identity,
+                             "config": {k: v.model_dump(mode="json") for k, v in rs.params.items()}})
 
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def stage_line(name: str, s: dict[str, Any]) -> str:
+    state = "; ".join(s["causes"]) if s["executed"] or s["causes"] else "fresh"
+    return f"{name}: {state}: executed {s['executed']}, cached {s['cached']} unit(s) in {s['seconds']:.2f} s"
+
+
 def run(rs: RunSetup, runtime: Runtime = Runtime(), echo: Callable[[str], None] = print) -> dict[str, Any]:
-    """Execute what is stale or missing; returns the summary (see the CLI's --summary-json)."""
-    store = rs.store
-    store.root.mkdir(parents=True, exist_ok=True)
-    store.clean_staging()
-    store.write_run_info({"source": rs.source.path, "source_sha256": rs.source.sha256,
-                          "topics": rs.source.identity,
-                          "config": {k: v.model_dump(mode="json") for k, v in rs.params.items()}})
-    progress = Progress.from_setting(runtime.progress)
-    summary: dict[str, Any] = {"stages": {}}
-    fps: dict[UnitRef, str] = {}
-    n: int | None = None
-    for stage in STAGES:
-        t0 = time.perf_counter()
-        planned = plan_stage(stage, rs.params[stage.name].hashed(), rs.source, n or 0, fps, BY_NAME, store)
-        todo = [u for u in planned if u.state != "fresh"]
-        causes = sorted({f"{u.state} ({u.cause})" for u in todo})
-        # Many units: one bar over them. A single unit gets the bar to report its own inner progress.
-        per_unit = len(todo) > 1
-        if per_unit:
-            progress.start(stage.name, len(todo))
-        for u in todo:
-            execute_unit(rs, u, runtime, Progress.disabled() if per_unit else progress)
-            if per_unit:
-                progress.advance()
-        if per_unit:
-            progress.finish()
-        seconds = time.perf_counter() - t0
-        outputs = [str(store.unit_dir(stage.name, u.key) / a.filename) for u in planned
-                   for a in stage.outputs.values()]
-        summary["stages"][stage.name] = {"executed": len(todo), "cached": len(planned) - len(todo),
-                                         "seconds": round(seconds, 3), "outputs": outputs,
-                                         "causes": causes}
-        state = "; ".join(causes) if todo else "fresh"
-        echo(f"{stage.name}: {state}: executed {len(todo)}, cached {len(planned) - len(todo)} "
-             f"unit(s) in {seconds:.2f} s")
-        if stage.name == "chunk":
-            n = n_chunks(store)
+    """Execute what is stale or missing, in this process; returns the summary (see the CLI's --summary-json).
+
+    The same planning and unit tasks as ``longdpm batch`` (``workflows.driver``), run in dependency order here.
+    Another process holding the run directory is waited for."""
+    from workflows.driver import InProcessExecutor, VideoJob, drive
+
+    job = VideoJob(name=rs.source.path, rs=rs, runtime=runtime)
+
+    def echo_ready(j: VideoJob, _r=None) -> None:
+        for stage in STAGES:
+            name = stage.name
+            if name in j.echoed:
+                continue
+            if name not in j.planned or any(r not in j.results for r in j.todo[name]):
+                return
+            j.echoed.add(name)
+            echo(stage_line(name, j.stage_summary(name)))
+
+    drive([job], InProcessExecutor(Progress.from_setting(runtime.progress)), on_result=echo_ready,
+          on_wait=lambda j, holder: echo(f"waiting: {rs.store.root} is in use by {holder}"),
+          on_done=echo_ready)
+    summary: dict[str, Any] = {"stages": job.summary()}
     summary["peak_rss_mb"] = round(peak_rss_mb(), 1)
-    summary["run_dir"] = str(store.root)
+    summary["run_dir"] = str(rs.store.root)
     return summary

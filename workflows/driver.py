@@ -1,0 +1,222 @@
+"""The one code path from plans to committed units, for ``longdpm run`` and ``longdpm batch``.
+
+For each video the driver takes the run directory's lock, plans every unit (fingerprints computed before anything
+runs), hands the stale and missing units to an executor with their dependencies, and collects one result per
+unit. The chunk count is only known once the chunk unit exists, so a video is planned in two steps: the chunk unit,
+then everything downstream of it. Executors: :class:`InProcessExecutor` (this process, dependency order) and
+``workflows.dask_exec.DaskExecutor`` (one Dask task per unit, GPU units on GPU workers).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+from pipeline.lock import RunLock
+from pipeline.params import Runtime
+from pipeline.plan import PlannedUnit, plan_stage
+from pipeline.progress import Progress
+from pipeline.stage import UnitRef
+from workflows.graph import BY_NAME, STAGES
+from workflows.units import UnitResult, UnitTask, execute, make_task
+
+
+class Executor(Protocol):
+    def submit(self, tasks: list[UnitTask], deps: dict[str, list[str]]) -> None:
+        """Queue tasks (in dependency order); ``deps`` maps a task key to the keys it waits for."""
+
+    def wait(self, timeout: float) -> list[tuple[str, UnitResult]]:
+        """Results that arrived, as (task key, result); may be empty after ``timeout`` seconds."""
+
+    def forget(self, keys: list[str]) -> None:
+        """The driver no longer needs these tasks' results."""
+
+
+@dataclass
+class VideoJob:
+    """One video: its setup (or the error that prevented it), its plan and its units' results."""
+
+    name: str                                   # the input as the user gave it
+    rs: Any = None                              # workflows.local.RunSetup, None when setup failed
+    error: str | None = None                    # first failure, one line
+    runtime: Runtime = Runtime()
+    lock: RunLock | None = None
+    state: str = "waiting"                      # waiting (for its lock) -> running -> done
+    planned: dict[str, list[PlannedUnit]] = field(default_factory=dict)
+    fingerprints: dict[UnitRef, str] = field(default_factory=dict)
+    results: dict[str, UnitResult] = field(default_factory=dict)      # by unit ref "stage/key"
+    todo: dict[str, list[str]] = field(default_factory=dict)          # stage -> refs submitted
+    keys: dict[str, str] = field(default_factory=dict)                # unit ref -> task key
+    pending: set[str] = field(default_factory=set)                    # task keys not finished
+    echoed: set[str] = field(default_factory=set)
+    waiting_since: float = 0.0
+    started: float = 0.0
+    finished: float = 0.0
+
+    @property
+    def status(self) -> str:
+        return "ok" if self.error is None else "failed"
+
+    @property
+    def units_total(self) -> int:
+        return sum(len(v) for v in self.todo.values())
+
+    def stage_summary(self, name: str) -> dict[str, Any]:
+        units = self.planned[name]
+        refs = set(self.todo.get(name, []))
+        done = [self.results[r] for r in refs if r in self.results]
+        executed = sum(1 for r in done if r.ok)
+        stage = BY_NAME[name]
+        causes = sorted({f"{u.state} ({u.cause})" for u in units if str(u.ref) in refs})
+        return {"executed": executed, "cached": len(units) - len(refs),
+                "failed": sum(1 for r in done if not r.ok and not r.skipped),
+                "seconds": round(sum(r.seconds for r in done), 3),
+                "outputs": [str(self.rs.store.unit_dir(name, u.key) / a.filename) for u in units
+                            for a in stage.outputs.values()],
+                "causes": causes}
+
+    def summary(self) -> dict[str, Any]:
+        return {name: self.stage_summary(name) for name in self.planned}
+
+
+def _plan(job: VideoJob, stages, n: int) -> list[UnitTask]:
+    rs = job.rs
+    tasks = []
+    for stage in stages:
+        params = rs.params[stage.name]
+        units = plan_stage(stage, params.hashed(), rs.source, n, job.fingerprints, BY_NAME, rs.store)
+        job.planned[stage.name] = units
+        job.todo[stage.name] = []
+        res = stage.resources_for(params, job.runtime)
+        for u in units:
+            if u.state == "fresh":
+                continue
+            t = make_task(rs.store.root, rs.source, u, params, job.runtime, {"GPU": res.gpu} if res.gpu else {})
+            tasks.append(t)
+            job.todo[stage.name].append(str(u.ref))
+            job.keys[str(u.ref)] = t.task_key
+    return tasks
+
+
+def _submit(job: VideoJob, tasks: list[UnitTask], executor: Executor, owner: dict[str, VideoJob]) -> None:
+    # A dependency that is fresh is already on disk; only units submitted in this drive are waited for.
+    deps = {t.task_key: [job.keys[d] for d in t.deps if d in job.keys] for t in tasks}
+    for t in tasks:
+        owner[t.task_key] = job
+        job.pending.add(t.task_key)
+    if tasks:
+        executor.submit(tasks, deps)
+
+
+def _start(job: VideoJob, executor: Executor, owner: dict[str, VideoJob]) -> None:
+    """The lock is held: clean leftovers of crashed writes, record the run, plan the chunk unit."""
+    from workflows.local import record_run
+
+    job.state, job.started = "running", time.perf_counter()
+    job.rs.store.clean_staging()
+    record_run(job.rs)
+    tasks = _plan(job, STAGES[:1], 0)
+    _submit(job, tasks, executor, owner)
+    if not tasks:
+        _plan_downstream(job, executor, owner)
+
+
+def _plan_downstream(job: VideoJob, executor: Executor, owner: dict[str, VideoJob]) -> None:
+    from workflows.local import n_chunks
+
+    n = n_chunks(job.rs.store)
+    _submit(job, _plan(job, STAGES[1:], n or 0), executor, owner)
+
+
+def drive(jobs: list[VideoJob], executor: Executor, on_result: Callable[[VideoJob, UnitResult], None] | None = None,
+          on_wait: Callable[[VideoJob, str], None] | None = None, on_done: Callable[[VideoJob], None] | None = None,
+          poll_s: float = 0.2) -> None:
+    """Run every job to completion (ok or failed). A job whose run directory another process holds waits for it,
+    then plans what that process left (usually nothing)."""
+    owner: dict[str, VideoJob] = {}
+
+    def finish(job: VideoJob) -> None:
+        job.state, job.finished = "done", time.perf_counter()
+        if job.rs is not None and job.lock is not None and job.lock.held:
+            job.rs.store.clean_staging()  # units cut short by a lost worker left staging folders
+            job.lock.release()
+        executor.forget([job.keys[r] for refs in job.todo.values() for r in refs])
+        if on_done:
+            on_done(job)
+
+    for job in jobs:
+        if job.rs is None:
+            finish(job)
+    try:
+        while any(j.state != "done" for j in jobs):
+            for job in jobs:
+                if job.state != "waiting":
+                    continue
+                if job.lock is None:
+                    job.lock = RunLock(job.rs.store.root)
+                if job.lock.try_acquire():
+                    _start(job, executor, owner)
+                    if not job.pending:
+                        finish(job)
+                elif not job.waiting_since:
+                    job.waiting_since = time.perf_counter()
+                    if on_wait:
+                        on_wait(job, job.lock.holder())
+            for key, r in executor.wait(poll_s):
+                job = owner.pop(key, None)
+                if job is None:
+                    continue
+                job.pending.discard(key)
+                job.results[r.ref] = r
+                if not r.ok and job.error is None:
+                    job.error = f"{r.ref}: {r.error}"
+                if r.ok and r.stage == STAGES[0].name and job.error is None:
+                    _plan_downstream(job, executor, owner)
+                if on_result:
+                    on_result(job, r)
+                if not job.pending and job.state == "running":
+                    finish(job)
+    finally:
+        for job in jobs:
+            if job.lock is not None:
+                job.lock.release()
+
+
+class InProcessExecutor:
+    """Runs each submitted task at once, in this process, in the order given (the plan's dependency order).
+
+    Errors propagate as they are (one line for a user error at the CLI), and a stage with one unit hands the
+    progress bar to that unit."""
+
+    def __init__(self, progress: Progress):
+        self.progress = progress
+        self._done: list[tuple[str, UnitResult]] = []
+
+    def submit(self, tasks: list[UnitTask], deps: dict[str, list[str]]) -> None:
+        by_stage: dict[str, list[UnitTask]] = {}
+        for t in tasks:
+            by_stage.setdefault(t.stage, []).append(t)
+        for name, group in by_stage.items():
+            per_unit = len(group) > 1
+            if per_unit:
+                self.progress.start(name, len(group))
+            for t in group:
+                started, t0 = time.time(), time.perf_counter()
+                execute(t, Progress.disabled() if per_unit else self.progress)
+                self._done.append((t.task_key, UnitResult(t.stage, t.key, ok=True, seconds=time.perf_counter() - t0,
+                                                          started_unix=started, finished_unix=time.time(),
+                                                          worker="local")))
+                if per_unit:
+                    self.progress.advance()
+            if per_unit:
+                self.progress.finish()
+
+    def wait(self, timeout: float) -> list[tuple[str, UnitResult]]:
+        done, self._done = self._done, []
+        if not done:
+            time.sleep(timeout)  # only while waiting for another process's lock
+        return done
+
+    def forget(self, keys: list[str]) -> None:
+        pass
