@@ -27,7 +27,7 @@ from pipeline import config as config_mod
 from pipeline.errors import InputError, LongdpmError
 from pipeline.params import Runtime
 from workflows.driver import VideoJob, drive
-from workflows.graph import sections
+from workflows.graph import STAGES, sections
 from workflows.local import RunSetup, check_predictor_inputs, resolve_source
 from workflows.units import UnitResult
 
@@ -101,10 +101,10 @@ class BatchProgress:
         c = self.counts()
         elapsed = time.perf_counter() - self.t0
         left = c["total"] - c["done"]
-        planned = c["videos_done"] == c["videos"] or all(len(j.planned) == 5 or j.state == "done" for j in self.jobs)
+        planned = all(len(j.planned) == len(STAGES) or j.state == "done" for j in self.jobs)
         eta = ("ETA 0 s" if left == 0 else f"ETA {elapsed / c['done'] * left:.0f} s" + ("" if planned else "+")) \
             if c["done"] else "ETA ?"
-        return (f"batch: {c['done']}/{c['total']} units, {c['videos_done']}/{c['videos']} videos done "
+        return (f"batch: {c['done']}/{c['total']} units run, {c['videos_done']}/{c['videos']} videos done "
                 f"({c['failed']} failed), {elapsed:.0f} s elapsed, {eta}")
 
     def update(self, force: bool = False) -> None:
@@ -165,8 +165,6 @@ class BatchOptions:
 
 
 def needs_gpu(jobs: list[VideoJob], runtime: Runtime) -> bool:
-    from workflows.graph import STAGES
-
     return any(s.resources_for(j.rs.params[s.name], runtime).gpu for j in jobs if j.rs is not None for s in STAGES)
 
 

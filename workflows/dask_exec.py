@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from typing import Any
 
 from pipeline.errors import ConfigError
@@ -52,7 +53,7 @@ def local_cluster(workers: int, gpu_workers: int, dashboard: bool = False):
     spec = {name: {"cls": Nanny, "options": {"nthreads": 1, "host": "127.0.0.1", "resources": res,
                                              "silence_logs": logging.ERROR}}
             for name, res in worker_resources(workers, gpu_workers)}
-    scheduler = {"cls": Scheduler, "options": {"host": "127.0.0.1",
+    scheduler = {"cls": Scheduler, "options": {"host": "127.0.0.1", "dashboard": dashboard,
                                                "dashboard_address": ":8787" if dashboard else None}}
     return SpecCluster(workers=spec, scheduler=scheduler, silence_logs=logging.ERROR, name="longdpm")
 
@@ -107,10 +108,8 @@ class DaskExecutor:
 
         out, self._failed_now = self._failed_now, []
         if out or not self._pending:
-            if not self._pending and not out:
-                import time
-
-                time.sleep(timeout)
+            if not out:
+                time.sleep(timeout)  # nothing in flight: the driver is waiting for another process's lock
             return out
         try:
             done, _ = wait(list(self._pending.values()), timeout=timeout, return_when="FIRST_COMPLETED")
@@ -147,6 +146,6 @@ def connect(scheduler: str | None, workers: int | None, gpu_workers: int | None,
                               "`dask scheduler` and pass its tcp://HOST:PORT") from e
         return client, None
     n = workers or os.cpu_count() or 1
-    g = cuda_devices() and 1 if gpu_workers is None else gpu_workers
+    g = gpu_workers if gpu_workers is not None else min(1, cuda_devices())
     cluster = local_cluster(n, g, dashboard)
     return Client(cluster), cluster
