@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="auto: a bar on a terminal, plain lines with counts and ETA otherwise")
     p.add_argument("--dashboard", action="store_true", help="start the Dask dashboard (needs bokeh) and print its address")
     p.add_argument("--no-eval", action="store_true", help="skip metrics for logs with ground truth")
+    p.add_argument("--max-active", type=int, metavar="N", help="videos in flight at once (default: 2 per worker, "
+                   "at least 4); bounds the scheduler's task count on long archives")
     _add_run_args(p)
 
     p = sub.add_parser("status", help="fresh / stale / missing per stage, with the cause")
@@ -192,7 +194,7 @@ def cmd_batch(args) -> int:
     opts = BatchOptions(store=Path(args.store), workers=args.workers, gpu_workers=args.gpu_workers,
                         scheduler=args.scheduler, config=args.config, overrides=tuple(args.overrides),
                         device=args.device, progress=args.progress, dashboard=args.dashboard,
-                        evaluate=not args.no_eval)
+                        evaluate=not args.no_eval, max_active=args.max_active)
     summary = run_batch(args.inputs, opts)
     if args.summary_json:
         from pipeline.atomic import write_text_atomic

@@ -168,9 +168,17 @@ def test_two_concurrent_batches_end_with_the_artifacts_of_one(archive, tmp_path)
     runs = [json.loads((tmp_path / f"s{i}.json").read_text()) for i in range(2)]
     # Every unit was computed by exactly one of the two processes.
     assert runs[0]["executed"] + runs[1]["executed"] == 18, outs
-    rc = main(["batch", *map(str, logs), "--store", str(single), "--workers", "1", "--progress", "off", "--no-eval"])
+    # The reference: one process, and one video in flight at a time (the bound on a long archive).
+    rc = main(["batch", *map(str, logs), "--store", str(single), "--workers", "2", "--progress", "off", "--no-eval",
+               "--max-active", "1", "--summary-json", str(tmp_path / "single.json")])
     assert rc == 0
     assert _outputs(shared) == _outputs(single)
+    spans = {}
+    for u in json.loads((tmp_path / "single.json").read_text())["units"]:
+        a, b = spans.get(u["video"], (float("inf"), 0.0))
+        spans[u["video"]] = (min(a, u["started_unix"]), max(b, u["finished_unix"]))
+    (a0, a1), (b0, b1) = spans.values()
+    assert a1 <= b0 or b1 <= a0, spans
 
 
 def test_run_waits_for_a_directory_another_process_holds(tiny_logs, tmp_path):
@@ -200,3 +208,11 @@ def test_discover_expands_directories_and_globs(archive, tmp_path):
     assert discover([str(tmp_path / "missing.mcap")]) == [str(tmp_path / "missing.mcap")]  # fails as a video
     with pytest.raises(Exception, match="no .mcap logs found"):
         discover([str(tmp_path / "*.mcap")])
+
+
+def test_nightly_example_config_resolves():
+    from pipeline import config as config_mod
+    from workflows.graph import sections
+
+    params = config_mod.resolve(sections(), str(TESTS.parent / "workflows" / "nightly.yaml"), [])
+    assert params["predict"].predictor == "rgbd-flow" and params["chunk"].length == 16

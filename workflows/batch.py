@@ -162,6 +162,7 @@ class BatchOptions:
     progress: str = "auto"
     dashboard: bool = False
     evaluate: bool = True
+    max_active: int | None = None     # videos in flight at once (default: 2 per worker, at least 4)
 
 
 def needs_gpu(jobs: list[VideoJob], runtime: Runtime) -> bool:
@@ -202,7 +203,8 @@ def run_batch(inputs: list[str], opts: BatchOptions, echo: Callable[[str], None]
                                                        resources={"CPU": 1} if executor.cpu_resource else None)
             progress.update(force=True)
 
-        drive(jobs, executor, on_result=lambda j, r: progress.update(), on_done=done,
+        max_active = opts.max_active or max(4, 2 * executor.n_workers)
+        drive(jobs, executor, on_result=lambda j, r: progress.update(), on_done=done, max_active=max_active,
               on_wait=lambda j, holder: echo(f"waiting: {j.rs.store.root} is in use by {holder}"))
         progress.close()
         for name, fut in eval_futures.items():

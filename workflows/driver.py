@@ -131,9 +131,10 @@ def _plan_downstream(job: VideoJob, executor: Executor, owner: dict[str, VideoJo
 
 def drive(jobs: list[VideoJob], executor: Executor, on_result: Callable[[VideoJob, UnitResult], None] | None = None,
           on_wait: Callable[[VideoJob, str], None] | None = None, on_done: Callable[[VideoJob], None] | None = None,
-          poll_s: float = 0.2) -> None:
+          poll_s: float = 0.2, max_active: int | None = None) -> None:
     """Run every job to completion (ok or failed). A job whose run directory another process holds waits for it,
-    then plans what that process left (usually nothing)."""
+    then plans what that process left (usually nothing). At most ``max_active`` videos are planned and in flight
+    at once, so the scheduler's task count stays bounded however long the archive is."""
     owner: dict[str, VideoJob] = {}
 
     def finish(job: VideoJob) -> None:
@@ -150,15 +151,20 @@ def drive(jobs: list[VideoJob], executor: Executor, on_result: Callable[[VideoJo
             finish(job)
     try:
         while any(j.state != "done" for j in jobs):
+            active = sum(j.state == "running" for j in jobs)
             for job in jobs:
                 if job.state != "waiting":
                     continue
+                if max_active is not None and active >= max_active:
+                    break
                 if job.lock is None:
                     job.lock = RunLock(job.rs.store.root)
                 if job.lock.try_acquire():
                     _start(job, executor, owner)
+                    active += 1
                     if not job.pending:
                         finish(job)
+                        active -= 1
                 elif not job.waiting_since:
                     job.waiting_since = time.perf_counter()
                     if on_wait:
