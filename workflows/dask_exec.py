@@ -41,8 +41,13 @@ def cuda_devices() -> int:
 def local_cluster(workers: int, gpu_workers: int, dashboard: bool = False):
     """A cluster of ``workers`` single-threaded worker processes on this machine (a LocalCluster with mixed
     resources, which LocalCluster itself cannot give)."""
+    import dask
     from distributed import Nanny, Scheduler, SpecCluster
 
+    # Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in every worker, which turns off glibc's adaptive mmap
+    # threshold: each large temporary array is then mapped and unmapped again, and predict ran 1.7x slower in a
+    # worker than in-process. Workers here run with glibc's defaults, like `longdpm run`.
+    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None})
     if workers < 1:
         raise ConfigError(f"--workers {workers}: pass 1 or more")
     if dashboard:
@@ -54,7 +59,7 @@ def local_cluster(workers: int, gpu_workers: int, dashboard: bool = False):
                                              "silence_logs": logging.ERROR}}
             for name, res in worker_resources(workers, gpu_workers)}
     scheduler = {"cls": Scheduler, "options": {"host": "127.0.0.1", "dashboard": dashboard,
-                                               "dashboard_address": ":8787" if dashboard else None}}
+                                               "dashboard_address": ":8787" if dashboard else ":0"}}
     return SpecCluster(workers=spec, scheduler=scheduler, silence_logs=logging.ERROR, name="longdpm")
 
 
