@@ -26,6 +26,13 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
                    help="override one param (repeatable), e.g. --set chunk.length=16")
 
 
+def _add_keep_arg(p: argparse.ArgumentParser, default: str) -> None:
+    p.add_argument("--keep", choices=["all", "results"], default=default,
+                   help="what the run directory keeps afterwards: all, or results (every table and fuse/video/*; "
+                   "predict's overlap maps and register's overlays go, recomputed when register or associate "
+                   f"reruns; default {default})")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="longdpm", description="Long-range 4D reconstruction from MCAP video logs "
                                  "(chunk -> predict -> register -> associate -> fuse).")
@@ -41,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device for predictors (not hashed)")
     p.add_argument("--summary-json", metavar="FILE", help="write per-stage executed/cached/seconds/outputs")
     p.add_argument("--progress", choices=["auto", "on", "off"], default="auto")
+    _add_keep_arg(p, "all")
     _add_run_args(p)
 
     p = sub.add_parser("batch", help="run many logs into one store on Dask (nightly archives)")
@@ -58,9 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-eval", action="store_true", help="skip metrics for logs with ground truth")
     p.add_argument("--max-active", type=int, metavar="N", help="videos in flight at once (default: 2 per worker, "
                    "at least 4); bounds the scheduler's task count on long archives")
+    _add_keep_arg(p, "all")
     _add_run_args(p)
 
-    p = sub.add_parser("status", help="fresh / stale / missing per stage, with the cause")
+    p = sub.add_parser("gc", help="shrink a run directory to what export, eval, Foxglove and a fuse rerun need")
+    p.add_argument("run_dir")
+    _add_keep_arg(p, "results")
+
+    p = sub.add_parser("status", help="fresh / stale / missing per stage, with the cause, and bytes per stage")
     p.add_argument("run_dir")
     p.add_argument("--json", action="store_true")
 
@@ -179,6 +192,13 @@ def cmd_run(args) -> int:
             overrides.append(f"source.{key}={json.dumps(getattr(args, flag))}")
     rs = local.setup(args.input, args.out, args.config, overrides)
     summary = local.run(rs, Runtime(device=args.device, progress=args.progress))
+    if args.keep != "all":
+        from workflows.gc import gc, human_bytes
+
+        summary["gc"] = gc(rs.store.root, args.keep,
+                           on_wait=lambda holder: print(f"waiting: {rs.store.root} is in use by {holder}"))
+        print(f"gc --keep {args.keep}: freed {human_bytes(summary['gc']['bytes_freed'])}, "
+              f"{human_bytes(summary['gc']['bytes_after'])} kept")
     print(f"outputs in {rs.store.root} (open fuse/video/world.mcap in Foxglove with "
           f"workflows/layouts/world.json); peak RSS {summary['peak_rss_mb']:.0f} MB")
     if args.summary_json:
@@ -194,7 +214,7 @@ def cmd_batch(args) -> int:
     opts = BatchOptions(store=Path(args.store), workers=args.workers, gpu_workers=args.gpu_workers,
                         scheduler=args.scheduler, config=args.config, overrides=tuple(args.overrides),
                         device=args.device, progress=args.progress, dashboard=args.dashboard,
-                        evaluate=not args.no_eval, max_active=args.max_active)
+                        evaluate=not args.no_eval, max_active=args.max_active, keep=args.keep)
     summary = run_batch(args.inputs, opts)
     if args.summary_json:
         from pipeline.atomic import write_text_atomic
@@ -210,26 +230,42 @@ def cmd_batch(args) -> int:
 
 def cmd_status(args) -> int:
     from workflows import local
+    from workflows.gc import human_bytes, stage_bytes
 
     rs = local.setup_from_run_dir(args.run_dir)
     planned = local.plan_all(rs, local.n_chunks(rs.store))
+    sizes = stage_bytes(rs.store.root)
     rows = {}
     for stage in local.STAGES:
         units = planned.get(stage.name)
         if units is None:
-            rows[stage.name] = {"state": "missing", "cause": "upstream chunk not computed", "units": 0}
+            rows[stage.name] = {"state": "missing", "cause": "upstream chunk not computed", "units": 0,
+                                "bytes": sizes.get(stage.name, 0)}
             continue
         bad = [u for u in units if u.state != "fresh"]
         state = "fresh" if not bad else ("missing" if all(u.state == "missing" for u in bad) else "stale")
         rows[stage.name] = {"state": state, "cause": bad[0].cause if bad else "", "units": len(units),
-                            "not_fresh": len(bad)}
+                            "not_fresh": len(bad), "bytes": sizes.get(stage.name, 0)}
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
         for name, r in rows.items():
-            extra = f" ({r['cause']}; {r.get('not_fresh', 0)}/{r['units']} units)" if r["state"] != "fresh" else \
-                f" ({r['units']} units)"
-            print(f"{name}: {r['state']}{extra}")
+            extra = f" ({r['cause']}; {r.get('not_fresh', 0)}/{r['units']} units" if r["state"] != "fresh" else \
+                f" ({r['units']} units"
+            print(f"{name}: {r['state']}{extra}, {human_bytes(r['bytes'])})")
+        print(f"total: {human_bytes(sum(sizes.values()))}")
+    return 0
+
+
+def cmd_gc(args) -> int:
+    from workflows.gc import gc, human_bytes
+
+    r = gc(args.run_dir, args.keep, on_wait=lambda holder: print(f"waiting: {args.run_dir} is in use by {holder}"))
+    for name, s in r["stages"].items():
+        print(f"{name}: freed {human_bytes(s['freed'])} ({s['freed']} bytes; {human_bytes(s['before'])} -> "
+              f"{human_bytes(s['after'])})")
+    print(f"total: freed {human_bytes(r['bytes_freed'])} ({r['bytes_freed']} bytes; {human_bytes(r['bytes_before'])}"
+          f" -> {human_bytes(r['bytes_after'])}), keep {r['keep']}")
     return 0
 
 
@@ -324,5 +360,5 @@ def cmd_demo(args) -> int:
 
 
 COMMANDS = {"run": cmd_run, "batch": cmd_batch, "status": cmd_status, "export": cmd_export, "eval": cmd_eval, "synth": cmd_synth,
-            "config": cmd_config, "demo": cmd_demo, "bench": cmd_bench,
+            "gc": cmd_gc, "config": cmd_config, "demo": cmd_demo, "bench": cmd_bench,
             "import": cmd_import}

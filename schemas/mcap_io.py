@@ -43,16 +43,21 @@ class McapArtifactWriter:
 
         with McapArtifactWriter(path, provenance={...}) as w:
             w.protobuf(topics.WORLD_CLOUD, msg, log_time_ns)
-            w.tensor(topics.WORLD_POINTS, array, log_time_ns, frame=3)
+            w.tensor(topics.PRED_POINTS, array, log_time_ns, source_frame=3, target_frame=3)
             w.json(topics.GT_OBJECTS, {"objects": [...]}, log_time_ns)
     """
 
-    def __init__(self, path: str | Path, provenance: dict[str, Any] | None = None, compression: str = "zstd"):
+    def __init__(self, path: str | Path, provenance: dict[str, Any] | None = None, compression: str = "zstd",
+                 chunk_per_message: bool = False):
         self._fh = open(path, "wb")
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
-        self._w = Writer(self._fh, compression=comp)
+        # One message per MCAP chunk: a reader decompresses only the messages it asks for (dense maps are
+        # hundreds of KB each, so the per-chunk overhead is negligible).
+        self._w = Writer(self._fh, compression=comp, chunk_size=1 if chunk_per_message else 1024 * 1024)
+        self.chunk_per_message = chunk_per_message
         self._w.start(profile="", library="longdpm")
         self._channels: dict[str, int] = {}
+        self._count = 0
         self._schemas: dict[str, int] = {}
         self._json_schema: int | None = None
         if provenance is not None:
@@ -91,13 +96,23 @@ class McapArtifactWriter:
         self._add(topic, json.dumps(obj, sort_keys=True).encode(), log_time_ns)
 
     def tensor(self, topic: str, array, log_time_ns: int, **meta: Any) -> None:
+        self.tensor_payload(topic, encode_tensor(array, **meta), log_time_ns)
+
+    def tensor_payload(self, topic: str, payload: bytes, log_time_ns: int) -> int:
+        """Add an encoded ``longdpm.tensor`` message; returns its ordinal among this file's messages (with
+        ``chunk_per_message``, message n is in the n-th chunk that holds messages: :func:`message_chunk_offsets`)."""
         if topic not in self._channels:
             self._channels[topic] = self._w.register_channel(topic, TENSOR_ENCODING, 0)
-        self._add(topic, encode_tensor(array, **meta), log_time_ns)
+        self._add(topic, payload, log_time_ns)
+        return self._count - 1
+
+    def metadata(self, name: str, values: dict[str, str]) -> None:
+        self._w.add_metadata(name, values)
 
     def _add(self, topic: str, data: bytes, log_time_ns: int) -> None:
         t = int(log_time_ns)
         self._w.add_message(self._channels[topic], log_time=t, publish_time=t, data=data)
+        self._count += 1
 
 
 def open_reader(fh):
@@ -118,6 +133,35 @@ def iter_decoded(path: str | Path, topics_: list[str], start_ns: int | None = No
         for _schema, channel, message, decoded in reader.iter_decoded_messages(
                 topics=topics_, starting_at=start_ns, ending_at=end_ns, log_time_order=True):
             yield channel.topic, message.log_time, decoded
+
+
+def message_chunk_offsets(reader) -> list[int]:
+    """File offsets of the chunks that hold messages, in write order (a chunk-per-message file's message n is in
+    chunk n); read from the summary only."""
+    summary = reader.get_summary()
+    if summary is None:
+        return []
+    return [ci.chunk_start_offset for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+            if ci.message_index_offsets]
+
+
+def read_chunk_messages(fh, offset: int) -> list:
+    """The Message records of the chunk that starts at ``offset`` (decompressed; nothing else is read)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.reader import breakup_chunk
+    from mcap.records import Chunk, Message
+
+    fh.seek(offset + 1 + 8)  # opcode and record length
+    chunk = Chunk.read(ReadDataStream(fh))
+    return [r for r in breakup_chunk(chunk) if isinstance(r, Message)]
+
+
+def read_metadata(reader, name: str) -> dict[str, str] | None:
+    """One metadata record by name, through the summary's metadata index (None if absent)."""
+    for record in reader.iter_metadata():
+        if record.name == name:
+            return dict(record.metadata)
+    return None
 
 
 def read_provenance(path: str | Path) -> dict[str, str]:

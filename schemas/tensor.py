@@ -1,7 +1,21 @@
 """``longdpm.tensor``: the message encoding of dense arrays (point maps, confidences) inside MCAP.
 
-A message is ``uint32 little-endian header length | JSON header | raw C-order array bytes``. The header holds
-``dtype`` (numpy str, little-endian), ``shape`` and any extra keys (e.g. ``source_frame``, ``target_frame``).
+A message is ``uint32 little-endian header length | JSON header | array bytes``. The header holds ``dtype``
+(numpy str, little-endian: the dtype of the *decoded* array), ``shape``, ``codec`` and any extra keys (e.g.
+``source_frame``, ``target_frame``). Codecs:
+
+- ``raw`` (also when the header has no codec): C-order bytes of the array.
+- ``f16s``: float16, byte-shuffled (all low bytes, then all high bytes, so the file's zstd sees the slowly
+  varying high bytes together). Error bound per value: ``|x' - x| <= 2**-11 * |x|`` (float16 round-to-nearest)
+  plus ``2**-25`` absolute below float16's normal range. Used when every value is finite and ``|x| <= 65000``,
+  else the array is stored ``raw``.
+- ``qdelta``: for a point map P_i(t) against its reference P_i(i) (decoded, float32): int16 steps
+  ``q = round((P - R) / step)`` with ``step = eps * ||R||`` per pixel, byte-shuffled. Error bound per
+  coordinate: ``eps / 2 * ||R||`` (plus float32 rounding); with ``eps = 2**-10`` that is ``2**-11 * ||R||``,
+  the f16s bound at the source pixel's distance from the chunk origin. Static pixels move by less than a step
+  between times and store zeros, which compress to almost nothing. When a step count would not fit in int16,
+  the map is stored f16s instead. Decoding needs the reference: :func:`decode_tensor` takes it.
+
 Channels with this encoding have no schema, so Foxglove lists them without trying to decode them; every dense
 channel has a Foxglove-viewable preview beside it.
 """
@@ -15,20 +29,91 @@ from typing import Any
 import numpy as np
 
 MESSAGE_ENCODING = "longdpm.tensor"
+F16_MAX = 65000.0
+QDELTA_EPS = 2.0 ** -10
+
+
+def _pack(header: dict[str, Any], payload: bytes) -> bytes:
+    h = json.dumps(header, sort_keys=True).encode()
+    return struct.pack("<I", len(h)) + h + payload
+
+
+def _shuffle(a: np.ndarray) -> bytes:
+    """Bytes of a 2-byte array, plane by plane (low bytes, then high bytes)."""
+    return np.ascontiguousarray(a).view(np.uint8).reshape(-1, 2).T.tobytes()
+
+
+def _unshuffle(buf, offset: int, dtype: str, shape: list[int]) -> np.ndarray:
+    planes = np.frombuffer(buf, dtype=np.uint8, offset=offset).reshape(2, -1)
+    out = np.empty((planes.shape[1], 2), np.uint8)
+    out[:, 0], out[:, 1] = planes
+    return out.view(dtype).reshape(shape)
 
 
 def encode_tensor(array: np.ndarray, **meta: Any) -> bytes:
-    """Serialise ``array`` plus JSON-able ``meta`` into one message payload."""
+    """``raw``: serialise ``array`` plus JSON-able ``meta`` into one message payload, losslessly."""
     arr = np.ascontiguousarray(array)
     if arr.dtype.byteorder == ">":
         arr = arr.astype(arr.dtype.newbyteorder("<"))
-    header = json.dumps({"dtype": arr.dtype.str, "shape": list(arr.shape), **meta}, sort_keys=True).encode()
-    return struct.pack("<I", len(header)) + header + arr.tobytes()
+    return _pack({"dtype": arr.dtype.str, "shape": list(arr.shape), **meta}, arr.tobytes())
 
 
-def decode_tensor(data: bytes) -> tuple[np.ndarray, dict[str, Any]]:
-    """Inverse of :func:`encode_tensor`; returns ``(array, header)``. The array is a read-only view."""
+def f16_representable(array: np.ndarray) -> bool:
+    return bool(np.isfinite(array).all() and (np.abs(array) <= F16_MAX).all())
+
+
+def encode_f16(array: np.ndarray, **meta: Any) -> bytes:
+    """``f16s`` (float arrays; falls back to ``raw`` outside float16's range). Decodes to float32."""
+    if not f16_representable(array):
+        return encode_tensor(np.asarray(array, np.float32), **meta)
+    h = {"dtype": "<f4", "shape": list(array.shape), "codec": "f16s", **meta}
+    return _pack(h, _shuffle(np.asarray(array).astype("<f2")))
+
+
+def f16_roundtrip(array: np.ndarray) -> np.ndarray:
+    """What :func:`encode_f16` then :func:`decode_tensor` give back (the reference a ``qdelta`` map is coded
+    against)."""
+    a = np.asarray(array)
+    return a.astype("<f2").astype(np.float32) if f16_representable(a) else a.astype(np.float32)
+
+
+def qdelta_step(reference: np.ndarray, eps: float) -> np.ndarray:
+    """(H, W, 1) float32 step per pixel: eps * ||R|| (a tiny floor keeps a zero reference decodable)."""
+    norm = np.sqrt(np.einsum("...k,...k->...", reference, reference, dtype=np.float32))
+    return (np.float32(eps) * np.maximum(norm, np.float32(1e-9)))[..., None].astype(np.float32)
+
+
+def encode_qdelta(array: np.ndarray, reference: np.ndarray, eps: float = QDELTA_EPS, **meta: Any) -> bytes:
+    """``qdelta`` of (H, W, 3) ``array`` against the decoded (H, W, 3) float32 ``reference``."""
+    step = qdelta_step(reference, eps)
+    q = np.subtract(array, reference, dtype=np.float32)   # float32 holds step counts < 2**24 exactly
+    q /= step
+    np.rint(q, out=q)
+    if not np.abs(q).max(initial=0) <= 32767:             # also false for NaN
+        return encode_f16(array, **meta)
+    h = {"dtype": "<f4", "shape": list(array.shape), "codec": "qdelta", "eps": eps, **meta}
+    return _pack(h, _shuffle(q.astype("<i2")))
+
+
+def read_header(data: bytes) -> tuple[dict[str, Any], int]:
     (n,) = struct.unpack_from("<I", data, 0)
-    header = json.loads(bytes(data[4 : 4 + n]))
-    arr = np.frombuffer(data, dtype=np.dtype(header["dtype"]), offset=4 + n)
-    return arr.reshape(header["shape"]), header
+    return json.loads(bytes(data[4 : 4 + n])), 4 + n
+
+
+def decode_tensor(data: bytes, reference: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    """Inverse of the encoders; returns ``(array, header)``. ``raw`` arrays are read-only views.
+
+    A ``qdelta`` map needs its decoded ``reference``; without one, a ValueError says so."""
+    header, off = read_header(data)
+    codec = header.get("codec", "raw")
+    shape = header["shape"]
+    if codec == "raw":
+        return np.frombuffer(data, dtype=np.dtype(header["dtype"]), offset=off).reshape(shape), header
+    if codec == "f16s":
+        return _unshuffle(data, off, "<f2", shape).astype(np.float32), header
+    if codec == "qdelta":
+        if reference is None:
+            raise ValueError("a qdelta tensor decodes only against its reference map (P_i(i))")
+        q = _unshuffle(data, off, "<i2", shape)
+        return (reference + q.astype(np.float32) * qdelta_step(reference, header["eps"])).astype(np.float32), header
+    raise ValueError(f"unknown longdpm.tensor codec {codec!r}; this file was written by a newer longdpm")

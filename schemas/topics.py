@@ -26,8 +26,6 @@ PRED_CALIBRATION = "/longdpm/predict/calibration"  # foxglove.CameraCalibration 
 REGISTER_OVERLAP_CLOUD = "/longdpm/register/overlap_cloud"  # foxglove.PointCloud: anchors green, supports red
 REGISTER_PAIR = "/longdpm/register/pair"           # json: the pair's Sim(3), fallback level and reason
 
-WORLD_POINTS = "/longdpm/world/points_xyz_world"   # longdpm.tensor float32 (H, W, 3) per frame at its own time
-WORLD_CONFIDENCE = "/longdpm/world/confidence"     # longdpm.tensor float32 (H, W)
 WORLD_CLOUD = "/longdpm/world/cloud"               # foxglove.PointCloud, decimated, frame world
 WORLD_CAMERA = "/longdpm/world/T_world_cam"        # foxglove.FrameTransform world -> camera
 WORLD_CONFIDENCE_IMAGE = "/longdpm/world/confidence_image"  # foxglove.RawImage mono8

@@ -28,9 +28,10 @@ class ChunkParams(StageParams):
 def plan_chunks(n_frames: int, length: int, overlap: int) -> list[tuple[int, int]]:
     """Inclusive (start, end) frame ranges.
 
-    Chunks start every L - O frames. The last chunk is anchored at the video's end with full length L, so it
-    is never degenerate; its overlap with the previous chunk is then >= O. Videos of at most L frames are one
-    chunk.
+    Chunks start every L - O frames. When they do not reach the video's end, one more chunk does: anchored at
+    the end with full length L if that overlaps the previous chunk by at most 2 O frames, otherwise starting
+    at the regular stride and shorter than L (at least O + 1 frames), so the last overlap is always within
+    O..2O and a short tail never re-predicts most of its neighbour. Videos of at most L frames are one chunk.
     """
     if length <= overlap:
         raise ConfigError(f"chunk.length ({length}) must exceed chunk.overlap ({overlap})")
@@ -40,14 +41,18 @@ def plan_chunks(n_frames: int, length: int, overlap: int) -> list[tuple[int, int
         return [(0, n_frames - 1)]
     stride = length - overlap
     starts = list(range(0, n_frames - length + 1, stride))
-    if starts[-1] + length < n_frames:
-        starts.append(n_frames - length)
-    return [(s, s + length - 1) for s in starts]
+    ranges = [(s, s + length - 1) for s in starts]
+    if ranges[-1][1] < n_frames - 1:
+        prev_end = ranges[-1][1]
+        anchored = n_frames - length
+        start = anchored if prev_end - anchored + 1 <= 2 * overlap else starts[-1] + stride
+        ranges.append((start, n_frames - 1))
+    return ranges
 
 
 class ChunkStage(Stage):
     name = "chunk"
-    version = "1"
+    version = "2"
     Params = ChunkParams
     unit_kind = "video"
     outputs = {"frames": ArtifactSpec("frames.parquet", "parquet", "frame index -> log_time_ns"),

@@ -56,14 +56,14 @@ class FuseParams(StageParams):
 
 class FuseStage(Stage):
     name = "fuse"
-    version = "2"
+    version = "3"
     Params = FuseParams
     upstream = ("chunk", "predict", "register", "associate")
     unit_kind = "video"
     outputs = {"poses": ArtifactSpec("poses.parquet", "parquet", "T_world_cam per frame"),
                "chunk_to_world": ArtifactSpec("chunk_to_world.parquet", "parquet", "S_world_chunk per chunk"),
                "tracks": ArtifactSpec("tracks.parquet", "parquet", "global 3D trajectories"),
-               "world": ArtifactSpec("world.mcap", "mcap", "world point maps, confidences, Foxglove preview")}
+               "world": ArtifactSpec("world.mcap", "mcap", "Foxglove view: clouds, cameras, images, tracks")}
 
     def run(self, ctx: StageContext) -> dict:
         from stages.io.pointmaps import preview_indices, read_cameras, read_pointmaps
@@ -106,14 +106,13 @@ class FuseStage(Stage):
                     j, lt = row[int(f)], int(times[f])
                     T_world_cam[f] = S_world[k].apply_to_pose(T_chunk_cam[j])
                     pts_chunk, conf = maps[(int(f), int(f))]
-                    pts = S_world[k].apply(pts_chunk).astype(np.float32)
                     H, W = conf.shape
-                    w.tensor(topics.WORLD_POINTS, pts, lt, frame=int(f), chunk=k)
-                    w.tensor(topics.WORLD_CONFIDENCE, conf, lt, frame=int(f), chunk=k)
                     idx = preview_indices(H, W, p.preview_points)
                     idx = idx[conf.reshape(-1)[idx] >= p.preview_min_confidence]
+                    # Only the preview is mapped: dense world points come from stages.io.world.world_points.
+                    pts = S_world[k].apply(pts_chunk.reshape(-1, 3)[idx]).astype(np.float32)
                     rgb = src[lt].rgb if lt in src else np.full((H, W, 3), 200, np.uint8)
-                    w.protobuf(topics.WORLD_CLOUD, fx.point_cloud(pts.reshape(-1, 3)[idx],
+                    w.protobuf(topics.WORLD_CLOUD, fx.point_cloud(pts,
                                                                   rgb.reshape(-1, 3)[idx], WORLD_FRAME, lt), lt)
                     w.protobuf(topics.WORLD_CAMERA, fx.frame_transform(T_world_cam[f], WORLD_FRAME, CAMERA_FRAME,
                                                                        lt), lt)

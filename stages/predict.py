@@ -118,7 +118,7 @@ def predictor_requirements(params: PredictParams, source) -> str | None:
 
 class PredictStage(Stage):
     name = "predict"
-    version = "1"
+    version = "2"
     Params = PredictParams
     upstream = ("chunk",)
     unit_kind = "chunk"

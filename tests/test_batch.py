@@ -216,3 +216,14 @@ def test_nightly_example_config_resolves():
 
     params = config_mod.resolve(sections(), str(TESTS.parent / "workflows" / "nightly.yaml"), [])
     assert params["predict"].predictor == "rgbd-flow" and params["chunk"].length == 16
+
+
+def test_plugin_predictor_runs_in_process_and_bad_specs_are_one_line(tiny_logs, tmp_path, capsys):
+    log = tiny_logs("kubric", 1)
+    assert main(["run", str(log), "--out", str(tmp_path / "run"), "--progress", "off", *GPU_PLUGIN]) == 0
+    assert RunStore(tmp_path / "run").manifest("fuse", "video") is not None
+    capsys.readouterr()
+    rc = main(["run", str(log), "--out", str(tmp_path / "bad"), "--set", "predict.predictor=plugin",
+               "--set", "predict.plugin.predictor=no_such_module:Pred"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and err.count("\n") == 0 and "predict.plugin.predictor" in err and "not found" in err

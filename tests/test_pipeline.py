@@ -127,8 +127,25 @@ def test_world_mcap_opens_and_carries_provenance(kubric_run):
     prov = read_provenance(world)
     assert prov["stage"] == "fuse" and len(prov["fingerprint"]) == 64
     seen = {topic for topic, _, _ in iter_decoded(world, [topics.WORLD_CLOUD, topics.WORLD_CAMERA,
-                                                           topics.WORLD_POINTS, topics.WORLD_CALIBRATION])}
-    assert seen == {topics.WORLD_CLOUD, topics.WORLD_CAMERA, topics.WORLD_POINTS, topics.WORLD_CALIBRATION}
+                                                           topics.WORLD_CALIBRATION])}
+    assert seen == {topics.WORLD_CLOUD, topics.WORLD_CAMERA, topics.WORLD_CALIBRATION}
+
+
+def test_dense_world_points_come_from_predict_and_the_chunk_transform(kubric_run):
+    """world.mcap holds no second dense copy; the reader maps P_f(f) of the chunk fuse used into the world."""
+    from stages.io.pointmaps import read_pointmaps
+    from stages.io.transforms import read_sim3s
+    from stages.io.world import world_points
+
+    _, run_dir, _ = kubric_run
+    for frame, chunk in ((0, 0), (20, 1), (39, 2)):
+        pts, conf = world_points(run_dir, frame)
+        P, C = read_pointmaps(run_dir / f"predict/chunk-{chunk:05d}/pointmaps.mcap", {(frame, frame)})[(frame, frame)]
+        S = read_sim3s(run_dir / "fuse/video/chunk_to_world.parquet", "chunk_to_world")[chunk]
+        np.testing.assert_allclose(pts, S.apply(P.astype(np.float64)), rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(conf, C)
+    with pytest.raises(Exception, match="does not exist"):
+        world_points(run_dir, 40)
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -49,10 +49,12 @@ def mean_footprint(log) -> float:
 def test_error_free_predictor_gives_exact_poses_and_tracks_and_the_crossing_floor(exact_run, capsys):
     log, run_dir = exact_run
     m = evaluate(run_dir, capsys)
-    assert m["ate"] < 1e-6 and m["tracking_epe_within"] < 1e-6 and m["tracking_epe_within_dynamic"] < 1e-6
+    # Exact up to the stored maps' encoding error (at most 2**-11 of a point's distance, schemas/tensor.py):
+    # a small fraction of a pixel footprint.
+    foot = mean_footprint(log)
+    assert m["ate"] < 1e-4 and m["tracking_epe_within"] < 0.05 * foot and m["tracking_epe_within_dynamic"] < 0.05 * foot
     # The floor of a hand-over: the nearest sample of the next chunk's first frame, about half a pixel
     # footprint from the true point for points visible there (docs/metrics.md).
-    foot = mean_footprint(log)
     assert 0 < m["tracking_epe_cross"] <= foot, (m["tracking_epe_cross"], foot)
     assert m["tracking_epe_cross_points"] > 0 and m["tracking_epe_no_motion_dynamic"] > 10 * m["tracking_epe_cross"]
     assert m["assoc_precision"] >= 0.95 and m["assoc_recall"] >= 0.7

@@ -163,6 +163,7 @@ class BatchOptions:
     dashboard: bool = False
     evaluate: bool = True
     max_active: int | None = None     # videos in flight at once (default: 2 per worker, at least 4)
+    keep: str = "all"                 # keep policy applied to each ok video afterwards (workflows.gc)
 
 
 def needs_gpu(jobs: list[VideoJob], runtime: Runtime) -> bool:
@@ -217,6 +218,16 @@ def run_batch(inputs: list[str], opts: BatchOptions, echo: Callable[[str], None]
         if cluster is not None:
             cluster.close()
     summary = batch_summary(jobs, metrics, time.time() - t_start)
+    if opts.keep != "all":  # once the evaluations, which read the run directories, are done
+        from workflows.gc import gc
+
+        for job in jobs:
+            if job.status == "ok":
+                v = summary["videos"][job.name]
+                try:
+                    v["bytes_freed"] = gc(job.rs.store.root, opts.keep)["bytes_freed"]
+                except LongdpmError as e:  # the video's results are complete; only the clean-up failed
+                    v["gc_error"] = str(e).splitlines()[0]
     summary["reports"] = write_reports(store, summary, t_start)
     return summary
 

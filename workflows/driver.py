@@ -88,15 +88,43 @@ def _plan(job: VideoJob, stages, n: int) -> list[UnitTask]:
         units = plan_stage(stage, params.hashed(), rs.source, n, job.fingerprints, BY_NAME, rs.store)
         job.planned[stage.name] = units
         job.todo[stage.name] = []
-        res = stage.resources_for(params, job.runtime)
         for u in units:
-            if u.state == "fresh":
-                continue
-            t = make_task(rs.store.root, rs.source, u, params, job.runtime, {"GPU": res.gpu} if res.gpu else {})
-            tasks.append(t)
-            job.todo[stage.name].append(str(u.ref))
-            job.keys[str(u.ref)] = t.task_key
+            if u.state != "fresh":
+                tasks.append(_task(job, u))
     return tasks
+
+
+def _task(job: VideoJob, u: PlannedUnit) -> UnitTask:
+    rs, params = job.rs, job.rs.params[u.stage.name]
+    res = u.stage.resources_for(params, job.runtime)
+    t = make_task(rs.store.root, rs.source, u, params, job.runtime, {"GPU": res.gpu} if res.gpu else {})
+    job.todo[u.stage.name].append(str(u.ref))
+    job.keys[str(u.ref)] = t.task_key
+    return t
+
+
+def _force_pruned(job: VideoJob, tasks: list[UnitTask]) -> list[UnitTask]:
+    """A predict unit ``longdpm gc --keep results`` pruned is fresh (same fingerprint) but lacks the overlap maps:
+    re-execute it, before its dependents, when a register unit reading it reruns. Associate and fuse read only
+    kept maps (reference rows, own-frame maps), so their reruns never recompute predict."""
+    needed: dict[str, str] = {}
+    for name in ("register",):
+        for u in job.planned.get(name, []):
+            if u.state != "fresh":
+                for d in u.deps:
+                    if d.stage == "predict":
+                        needed.setdefault(d.key, name)
+    forced = []
+    for u in job.planned.get("predict", []):
+        m = job.rs.store.manifest("predict", u.key) if u.state == "fresh" and u.key in needed else None
+        if m is not None and m.extra.get("kept") == "results":
+            u.state, u.cause = "stale", f"pruned by `longdpm gc --keep results`; {needed[u.key]} needs its overlap maps"
+            forced.append(_task(job, u))
+    if not forced:
+        return tasks
+    # tasks are in stage order: the forced predict units go after the planned ones, before any register unit
+    first = [t for t in tasks if t.stage == "predict"]
+    return sorted(first + forced, key=lambda t: t.index) + [t for t in tasks if t.stage != "predict"]
 
 
 def _submit(job: VideoJob, tasks: list[UnitTask], executor: Executor, owner: dict[str, VideoJob]) -> None:
@@ -126,7 +154,7 @@ def _plan_downstream(job: VideoJob, executor: Executor, owner: dict[str, VideoJo
     from workflows.local import n_chunks
 
     n = n_chunks(job.rs.store)
-    _submit(job, _plan(job, STAGES[1:], n or 0), executor, owner)
+    _submit(job, _force_pruned(job, _plan(job, STAGES[1:], n or 0)), executor, owner)
 
 
 def drive(jobs: list[VideoJob], executor: Executor, on_result: Callable[[VideoJob, UnitResult], None] | None = None,

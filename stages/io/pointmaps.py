@@ -1,15 +1,29 @@
-"""Read and write the predict stage's dense output (``pointmaps.mcap``) and camera table."""
+"""Read and write the predict stage's dense output (``pointmaps.mcap``) and camera table.
+
+Layout (version 2): every dense map is its own zstd MCAP chunk. P_i(i) and every confidence are ``f16s``; P_i(t)
+for t != i is ``qdelta`` against the decoded P_i(i) (``schemas/tensor.py`` states both error bounds: at most
+2**-11 of the source pixel's distance from the chunk origin per coordinate). A metadata record
+``longdpm.pointmap_index`` lists (kind, source, target, log time, message ordinal), so a reader that wants k
+maps decompresses those k (plus the P_i(i) references of the qdelta ones) and nothing else.
+"""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import ArtifactError
 from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
-from schemas.mcap_io import McapArtifactWriter, iter_decoded
+from schemas.mcap_io import (McapArtifactWriter, message_chunk_offsets, open_reader, read_chunk_messages,
+                             read_metadata)
+from schemas.tensor import decode_tensor, encode_f16, encode_qdelta, f16_roundtrip
+
+INDEX_METADATA = "longdpm.pointmap_index"
+LAYOUT_VERSION = "2"
 from schemas.tables import column, make_table, pose_columns, poses_from_columns, read_table, write_table
 from stages.predictors.base import ChunkInput, ChunkPrediction
 
@@ -28,11 +42,18 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
     H, W = chunk.shape_hw
     frame_id = chunk_frame(chunk.chunk)
     idx = preview_indices(H, W, preview_points)
-    with McapArtifactWriter(path, provenance=provenance) as w:
+    index: list[list] = []       # [kind, source, target, log_time_ns, message ordinal]
+    # Each P_i(t) is coded against P_i(i) as the reader will decode it.
+    refs = {i: f16_roundtrip(pred.points[(i, i)]) for i, t in pairs if i == t}
+    with McapArtifactWriter(path, provenance=provenance, chunk_per_message=True) as w:
         for i, t in pairs:
             lt = int(chunk.log_time_ns[pos[t]])
-            w.tensor(topics.PRED_POINTS, pred.points[(i, t)], lt, source_frame=i, target_frame=t)
-            w.tensor(topics.PRED_CONFIDENCE, pred.confidence[(i, t)], lt, source_frame=i, target_frame=t)
+            meta = {"source_frame": i, "target_frame": t}
+            P = pred.points[(i, t)]
+            payload = encode_f16(P, **meta) if i == t else encode_qdelta(P, refs[i], **meta)
+            index.append(["points", i, t, lt, w.tensor_payload(topics.PRED_POINTS, payload, lt)])
+            index.append(["confidence", i, t, lt, w.tensor_payload(
+                topics.PRED_CONFIDENCE, encode_f16(pred.confidence[(i, t)], **meta), lt)])
             if i != t:
                 continue
             j = pos[i]
@@ -43,27 +64,51 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
             w.protobuf(topics.PRED_CONFIDENCE_IMAGE,
                        fx.raw_image(fx.confidence_preview(pred.confidence[(i, t)]), "mono8", CAMERA_FRAME, lt), lt)
             w.protobuf(topics.PRED_CALIBRATION, fx.camera_calibration(pred.K[j], W, H, CAMERA_FRAME, lt), lt)
+        w.metadata(INDEX_METADATA, {"version": LAYOUT_VERSION, "maps": json.dumps(index)})
     write_table(table_path, make_table("cameras", {
         "frame": chunk.frames, "log_time_ns": chunk.log_time_ns, **pose_columns(pred.T_chunk_cam),
         "K": pred.K.reshape(-1, 9)}, frame=frame_id))
 
 
+def read_index(reader, path: Path) -> list[tuple[str, int, int, int, int]]:
+    meta = read_metadata(reader, INDEX_METADATA)
+    if meta is None or meta.get("version") != LAYOUT_VERSION:
+        raise ArtifactError(f"{path} was written by an older longdpm (point-map layout "
+                            f"{(meta or {}).get('version', '1')}, this version reads {LAYOUT_VERSION}); rerun "
+                            "`longdpm run` to recompute predict")
+    return [tuple(e) for e in json.loads(meta["maps"])]
+
+
 def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
                    start_ns: int | None = None, end_ns: int | None = None
                    ) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
-    """(source, target) -> (points (H, W, 3) float32, confidence (H, W) float32), optionally filtered.
+    """(source, target) -> (points (H, W, 3) float32, confidence (H, W) float32), optionally filtered by pair
+    and by target log time (``start_ns <= t <= end_ns``). Decompresses only the maps asked for and the P_i(i)
+    they are coded against."""
+    with open(path, "rb") as fh:
+        reader = open_reader(fh)
+        index = read_index(reader, path)
+        offsets = message_chunk_offsets(reader)
+        where = {(kind, i, t): n for kind, i, t, _lt, n in index}
 
-    ``start_ns``/``end_ns`` restrict by target log time through the MCAP index.
-    """
-    pts: dict[tuple[int, int], np.ndarray] = {}
-    conf: dict[tuple[int, int], np.ndarray] = {}
-    for topic, _lt, (arr, header) in iter_decoded(path, [topics.PRED_POINTS, topics.PRED_CONFIDENCE],
-                                                  start_ns, end_ns):
-        key = (int(header["source_frame"]), int(header["target_frame"]))
-        if pairs is not None and key not in pairs:
-            continue
-        (pts if topic == topics.PRED_POINTS else conf)[key] = arr
-    return {k: (pts[k], conf[k]) for k in pts if k in conf}
+        def wanted(i: int, t: int, lt: int) -> bool:
+            return ((pairs is None or (i, t) in pairs) and (start_ns is None or lt >= start_ns)
+                    and (end_ns is None or lt <= end_ns))
+
+        keys = [(i, t) for kind, i, t, lt, _n in index if kind == "points" and wanted(i, t, lt)]
+
+        def decode(kind: str, i: int, t: int, reference=None) -> np.ndarray:
+            (msg,) = read_chunk_messages(fh, offsets[where[(kind, i, t)]])
+            return decode_tensor(msg.data, reference)[0]
+
+        refs: dict[int, np.ndarray] = {}
+        out = {}
+        for i, t in keys:
+            if i not in refs:
+                refs[i] = decode("points", i, i)
+            P = refs[i] if i == t else decode("points", i, t, refs[i])
+            out[(i, t)] = (P, decode("confidence", i, t))
+        return out
 
 
 def read_cameras(table_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
