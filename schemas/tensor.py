@@ -83,9 +83,11 @@ def qdelta_step(reference: np.ndarray, eps: float) -> np.ndarray:
     return (np.float32(eps) * np.maximum(norm, np.float32(1e-9)))[..., None].astype(np.float32)
 
 
-def encode_qdelta(array: np.ndarray, reference: np.ndarray, eps: float = QDELTA_EPS, **meta: Any) -> bytes:
-    """``qdelta`` of (H, W, 3) ``array`` against the decoded (H, W, 3) float32 ``reference``."""
-    step = qdelta_step(reference, eps)
+def encode_qdelta(array: np.ndarray, reference: np.ndarray, eps: float = QDELTA_EPS,
+                  step: np.ndarray | None = None, **meta: Any) -> bytes:
+    """``qdelta`` of (H, W, 3) ``array`` against the decoded (H, W, 3) float32 ``reference`` (``step``: its
+    precomputed ``qdelta_step(reference, eps)``)."""
+    step = qdelta_step(reference, eps) if step is None else step
     q = np.subtract(array, reference, dtype=np.float32)   # float32 holds step counts < 2**24 exactly
     q /= step
     np.rint(q, out=q)
@@ -100,10 +102,12 @@ def read_header(data: bytes) -> tuple[dict[str, Any], int]:
     return json.loads(bytes(data[4 : 4 + n])), 4 + n
 
 
-def decode_tensor(data: bytes, reference: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+def decode_tensor(data: bytes, reference: np.ndarray | None = None,
+                  step: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """Inverse of the encoders; returns ``(array, header)``. ``raw`` arrays are read-only views.
 
-    A ``qdelta`` map needs its decoded ``reference``; without one, a ValueError says so."""
+    A ``qdelta`` map needs its decoded ``reference``; without one, a ValueError says so. ``step`` may pass
+    ``qdelta_step(reference, QDELTA_EPS)`` when several maps share a reference."""
     header, off = read_header(data)
     codec = header.get("codec", "raw")
     shape = header["shape"]
@@ -114,6 +118,8 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None) -> tuple[np.
     if codec == "qdelta":
         if reference is None:
             raise ValueError("a qdelta tensor decodes only against its reference map (P_i(i))")
-        q = _unshuffle(data, off, "<i2", shape)
-        return (reference + q.astype(np.float32) * qdelta_step(reference, header["eps"])).astype(np.float32), header
+        q = _unshuffle(data, off, "<i2", shape).astype(np.float32)
+        q *= step if step is not None and header["eps"] == QDELTA_EPS else qdelta_step(reference, header["eps"])
+        q += reference
+        return q, header
     raise ValueError(f"unknown longdpm.tensor codec {codec!r}; this file was written by a newer longdpm")

@@ -23,6 +23,7 @@ from stages.io.transforms import read_sim3s
 ANCHOR_RGB = np.array([40, 200, 60], np.uint8)
 SUPPORT_RGB = np.array([230, 40, 40], np.uint8)
 OTHER_RGB = np.array([140, 140, 140], np.uint8)
+OVERLAY_POINTS = 20000  # points of the Foxglove overlap overlay (a regular pixel grid)
 
 
 def pair_row(index: int, a: int, b: int, n_frames: int, r: PairRegistration) -> dict:
@@ -41,7 +42,7 @@ def read_pair_sim3(path) -> Sim3:
 
 class RegisterStage(Stage):
     name = "register"
-    version = "3"
+    version = "4"
     Params = RegistrationParams
     upstream = ("chunk", "predict")
     unit_kind = "pair"
@@ -72,11 +73,15 @@ class RegisterStage(Stage):
                 "n_anchors": r.n_anchors, "n_supports": r.n_supports, "scale": r.S_a_b.scale}
 
     def _write_overlay(self, ctx: StageContext, points_a: np.ndarray, r: PairRegistration, a: int, lt: int) -> None:
+        from stages.io.pointmaps import preview_indices
+
         rgb = np.where(r.anchor_mask[..., None], ANCHOR_RGB, np.where(r.support_mask[..., None], SUPPORT_RGB,
                                                                        OTHER_RGB)).reshape(-1, 3)
+        # A regular grid, as the other previews: the full overlap at 518x518 was 4 MB per pair to inspect.
+        idx = preview_indices(*points_a.shape[:2], OVERLAY_POINTS)
         with McapArtifactWriter(ctx.out / "overlap.mcap", provenance=ctx.provenance(self.name)) as w:
             w.protobuf(topics.REGISTER_OVERLAP_CLOUD,
-                       fx.point_cloud(points_a.reshape(-1, 3), rgb.astype(np.uint8), chunk_frame(a), lt), lt)
+                       fx.point_cloud(points_a.reshape(-1, 3)[idx], rgb[idx].astype(np.uint8), chunk_frame(a), lt), lt)
             w.json(topics.REGISTER_PAIR, {"pair": ctx.index, "method": r.method, "fallback_level": r.fallback_level,
                                           "fallback_reason": r.fallback_reason, "n_anchors": r.n_anchors,
                                           "n_supports": r.n_supports, "scale": r.S_a_b.scale}, lt)

@@ -114,3 +114,31 @@ def test_reading_one_map_touches_a_bounded_number_of_bytes(tiny_logs, tmp_path, 
     assert set(one) == {(12, 20)}
     np.testing.assert_array_equal(one[(12, 20)][0], everything[(12, 20)][0])
     assert touched < 0.25 * size, (touched, size)
+
+
+def test_older_artifacts_are_recomputed_with_a_clear_cause_never_misread(tiny_logs, tmp_path, capsys):
+    """A run directory of the previous layout (raw float32 maps, no index, predict version 1): the plan says why
+    it recomputes, and a direct read of such a file names the fix."""
+    import json
+
+    from pipeline.cli import main
+    from schemas import topics
+    from schemas.mcap_io import McapArtifactWriter
+    from stages.io.pointmaps import read_pointmaps
+
+    log, run = tiny_logs("kubric", 1), tmp_path / "run"
+    assert main(["run", str(log), "--out", str(run), "--progress", "off"]) == 0
+    unit = run / "predict" / "chunk-00000"
+    old = unit / "pointmaps.mcap"
+    with McapArtifactWriter(old, provenance={"stage": "predict"}) as w:    # the version-1 layout
+        w.tensor(topics.PRED_POINTS, np.zeros((48, 64, 3), np.float32), 1, source_frame=0, target_frame=0)
+    with pytest.raises(Exception, match="older longdpm .* rerun `longdpm run` to recompute predict"):
+        read_pointmaps(old)
+    m = json.loads((unit / "manifest.json").read_text())
+    m["version"], m["fingerprint"] = "1", "0" * 64
+    (unit / "manifest.json").write_text(json.dumps(m))
+    capsys.readouterr()
+    assert main(["run", str(log), "--out", str(run), "--progress", "off"]) == 0
+    out = capsys.readouterr().out
+    assert "predict: stale (code version 1 -> 2): executed 1, cached 2" in out
+    assert len(read_pointmaps(old)) > 10

@@ -20,7 +20,7 @@ from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
 from schemas.mcap_io import (McapArtifactWriter, message_chunk_offsets, open_reader, read_chunk_messages,
                              read_metadata)
-from schemas.tensor import decode_tensor, encode_f16, encode_qdelta, f16_roundtrip
+from schemas.tensor import QDELTA_EPS, decode_tensor, encode_f16, encode_qdelta, f16_roundtrip, qdelta_step
 
 INDEX_METADATA = "longdpm.pointmap_index"
 LAYOUT_VERSION = "2"
@@ -45,12 +45,13 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
     index: list[list] = []       # [kind, source, target, log_time_ns, message ordinal]
     # Each P_i(t) is coded against P_i(i) as the reader will decode it.
     refs = {i: f16_roundtrip(pred.points[(i, i)]) for i, t in pairs if i == t}
+    steps = {i: qdelta_step(r, QDELTA_EPS) for i, r in refs.items()}
     with McapArtifactWriter(path, provenance=provenance, chunk_per_message=True) as w:
         for i, t in pairs:
             lt = int(chunk.log_time_ns[pos[t]])
             meta = {"source_frame": i, "target_frame": t}
             P = pred.points[(i, t)]
-            payload = encode_f16(P, **meta) if i == t else encode_qdelta(P, refs[i], **meta)
+            payload = encode_f16(P, **meta) if i == t else encode_qdelta(P, refs[i], step=steps[i], **meta)
             index.append(["points", i, t, lt, w.tensor_payload(topics.PRED_POINTS, payload, lt)])
             index.append(["confidence", i, t, lt, w.tensor_payload(
                 topics.PRED_CONFIDENCE, encode_f16(pred.confidence[(i, t)], **meta), lt)])
@@ -97,16 +98,19 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
 
         keys = [(i, t) for kind, i, t, lt, _n in index if kind == "points" and wanted(i, t, lt)]
 
-        def decode(kind: str, i: int, t: int, reference=None) -> np.ndarray:
+        def decode(kind: str, i: int, t: int, reference=None, step=None) -> np.ndarray:
             (msg,) = read_chunk_messages(fh, offsets[where[(kind, i, t)]])
-            return decode_tensor(msg.data, reference)[0]
+            return decode_tensor(msg.data, reference, step)[0]
 
         refs: dict[int, np.ndarray] = {}
+        steps: dict[int, np.ndarray] = {}
         out = {}
         for i, t in keys:
             if i not in refs:
                 refs[i] = decode("points", i, i)
-            P = refs[i] if i == t else decode("points", i, t, refs[i])
+            if i != t and i not in steps:
+                steps[i] = qdelta_step(refs[i], QDELTA_EPS)
+            P = refs[i] if i == t else decode("points", i, t, refs[i], steps[i])
             out[(i, t)] = (P, decode("confidence", i, t))
         return out
 
