@@ -37,6 +37,9 @@ class PredictParams(StageParams):
     """Your own predictor class (used when predictor=plugin)."""
     preview_points: int = 4000
     """Points per frame in the Foxglove preview cloud of pointmaps.mcap."""
+    encoding: Literal["compact", "lossless"] = "compact"
+    """How dense maps are stored: compact (float16 / quantised deltas, every coordinate within 2**-11 of the
+    point's distance, schemas/tensor.py) or lossless float32 (about 3x the bytes)."""
     track_every: int = Field(5, ge=0)
     """Every this many video frames, the frame's dense tracks P_f(t) to the chunk's end are stored (the dense
     tracking snippets start there, as in the paper's protocol); 0 stores only the reference row."""
@@ -48,7 +51,7 @@ class PredictParams(StageParams):
     def hashed(self) -> dict[str, Any]:
         # Only the selected predictor's params change results (its hashed() may hash weights by content).
         return {"predictor": self.predictor, self.predictor: self.selected.hashed(),
-                "preview_points": self.preview_points, "track_every": self.track_every}
+                "preview_points": self.preview_points, "track_every": self.track_every, "encoding": self.encoding}
 
 
 _PREDICTORS: dict[str, Any] = {}
@@ -155,5 +158,5 @@ class PredictStage(Stage):
         pred = make_predictor(p, ctx.runtime.device).predict(chunk, pairs)
         validate_prediction(pred, chunk, pairs, p.predictor)
         write_prediction(ctx.out / "pointmaps.mcap", ctx.out / "cameras.parquet", chunk, pred, pairs,
-                         ctx.provenance(self.name), p.preview_points)
+                         ctx.provenance(self.name), p.preview_points, lossless=p.encoding == "lossless")
         return {"pairs": len(pairs), "frames": [s, e]}

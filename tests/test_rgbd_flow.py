@@ -309,3 +309,78 @@ def test_static_tracks_stay_at_their_source_point_and_movers_move(scene, name):
         assert err(P)[static].mean() < 0.5 * err(Pu)[static].mean(), t
         # a slow mover held still errs by at most its motion, inside the threshold
         assert err(P)[moving].mean() < 1.2 * err(Pu)[moving].mean(), t
+
+
+def test_working_resolution_keeps_rays_and_surfaces():
+    """Planted: a tilted plane and a depth step rendered at 128 x 96, downsampled to work_max_side 64 / 96."""
+    from stages.predictors.rgbd_flow import _Resample
+
+    K = np.array([[100.0, 0.0, 63.2], [0.0, 101.0, 47.7], [0.0, 0.0, 1.0]])
+    x = (np.arange(W) - K[0, 2]) / K[0, 0]
+    y = (np.arange(H) - K[1, 2]) / K[1, 1]
+    xr = np.broadcast_to(x[None], (H, W))
+    plane = 2.0 / (1.0 - 0.8 * xr)  # z = 2 + 0.8 X (tilted ~39 deg about the camera's y axis)
+    step = np.where(np.arange(W)[None] < 63, 1.0, 3.0) * np.ones((H, 1))  # an edge inside a block at 1/2 scale
+    depth = np.stack([plane, step]).astype(np.float32)
+    depth[0, 10:13, 20:23] = 0.0  # a hole: blocks mostly unmeasured stay unmeasured
+    chunk = ChunkInput(chunk=0, frames=np.arange(2), log_time_ns=np.arange(2), rgb=np.zeros((2, H, W, 3), np.uint8),
+                       depth_m=depth, K=np.stack([K, K]), source_path="planted")
+    for side in (64, 96):
+        work, scale = RgbdFlowPredictor(RgbdFlowParams(work_max_side=side))._working(chunk)
+        h, w = work.depth_m.shape[1:]
+        assert (w, h) == (side, side * H // W) and work.rgb.shape == (2, h, w, 3)
+        Kw = work.K[0]
+        # the working pixels' rays lifted with the working depth lie on the plane (z = 2 + 0.8 X)
+        u, v = np.meshgrid(np.arange(w), np.arange(h))
+        z = work.depth_m[0]
+        X = (u - Kw[0, 2]) / Kw[0, 0] * z
+        on = z > 0
+        assert np.abs(z - 2.0 - 0.8 * X)[on].max() < 2e-4 * z[on].max(), side
+        assert (~on).sum() > 0 and (~on).sum() <= 9 * (side / W) ** 2 + 2
+        # a block across the step takes the nearer surface: no mixed depth
+        assert set(np.unique(work.depth_m[1])) == {1.0, 3.0}
+        # a 3D point projects to the same place with both intrinsics (pixel centres: x_w = (x + 0.5) s - 0.5)
+        P = np.array([[0.3, -0.2, 2.0], [-0.5, 0.4, 3.0]])
+        full, wk = (P @ K.T)[:, :2] / P[:, 2:], (P @ Kw.T)[:, :2] / P[:, 2:]
+        up = _Resample((H, W), scale)
+        back = np.stack([up.to_full(wk[:, 0].astype(np.float32), 0), up.to_full(wk[:, 1].astype(np.float32), 1)], 1)
+        assert np.allclose(back, full, atol=1e-4), side
+    assert RgbdFlowPredictor(RgbdFlowParams(work_max_side=None))._working(chunk)[1] is None
+    assert RgbdFlowParams(work_max_side=64).hashed() != RgbdFlowParams().hashed()
+
+
+@pytest.mark.parametrize("name", ["odyssey", "kubric"])
+def test_working_resolution_predicts_the_logs_shape_and_poses(scene, name):
+    """At half / three quarters of the log's resolution: maps of the log's shape lifted from its depth with its
+    intrinsics, poses close to the full-resolution run's, moving pixels still flagged."""
+    chunk, gt, full, full_state = scene(name)
+    T_gt = np.linalg.inv(gt[0].T_world_cam) @ np.stack([g.T_world_cam for g in gt])
+    depth = float(np.median(gt[0].depth_m))
+    err_full = np.linalg.norm((np.linalg.inv(T_gt) @ full.T_chunk_cam)[:, :3, 3], axis=1).max()
+    for side in (64, 96):
+        pred, state = RgbdFlowPredictor(RgbdFlowParams(work_max_side=side), num_threads=2).analyse(chunk, PAIRS)
+        validate_prediction(pred, chunk, PAIRS, "rgbd-flow")
+        assert state.depth.shape == (S, side * H // W, side) and np.array_equal(pred.K, chunk.K)
+        E = np.linalg.inv(full.T_chunk_cam) @ pred.T_chunk_cam
+        assert max(_rot_deg(e[:3, :3]) for e in E) < 0.5, side
+        assert np.linalg.norm(E[:, :3, 3], axis=1).max() < 0.015 * depth, side
+        err = np.linalg.norm((np.linalg.inv(T_gt) @ pred.T_chunk_cam)[:, :3, 3], axis=1).max()
+        assert err < max(1.5 * err_full, 0.01 * depth), (side, err, err_full)
+        # own-time maps: the log's depth at each log pixel, lifted with the log's intrinsics
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        for j in (0, 7, S - 1):
+            z = chunk.depth_m[j]
+            cam = np.stack([(u - chunk.K[j][0, 2]) / chunk.K[j][0, 0] * z, (v - chunk.K[j][1, 2]) / chunk.K[j][1, 1] * z, z], -1)
+            expect = cam @ pred.T_chunk_cam[j][:3, :3].T + pred.T_chunk_cam[j][:3, 3]
+            near = z < 80.0
+            assert np.allclose(pred.points[(FIRST + j, FIRST + j)][near], expect[near], atol=1e-4 * depth), j
+        if name == "kubric":  # the movers still move and are flagged, at the log's pixels
+            truth = np.stack([_dynamic(g) for g in gt])
+            own = np.stack([pred.confidence[(FIRST + j, FIRST + j)] for j in range(S)])
+            assert np.median(own[truth]) < 0.5 * np.median(own[~truth]), side
+            P, P0 = pred.points[(FIRST, FIRST + 2)], pred.points[(FIRST, FIRST)]
+            moved = np.linalg.norm(P - P0, axis=-1) / gt[0].depth_m
+            gt_moved = np.linalg.norm(_gt_points(gt, 0, 2) - _gt_points(gt, 0, 0), axis=-1) / gt[0].depth_m
+            tracked = pred.confidence[(FIRST, FIRST + 2)] > 1.5
+            assert np.median(moved[tracked & (gt_moved > 0.05)]) > 0.3 * np.median(gt_moved[tracked & (gt_moved > 0.05)])
+            assert np.median(moved[tracked & (gt_moved < 1e-6)]) < 0.01

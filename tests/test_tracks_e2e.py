@@ -17,7 +17,7 @@ from schemas.tables import column, read_table
 ZERO = ["pose_rot_deg", "pose_trans_rel", "camera_rot_deg", "camera_trans_rel", "camera_dynamic_gain", "iid_std",
         "field_std", "scale_drift", "boundary_std", "dynamic_std", "dynamic_offset_rel", "dynamic_rot_deg",
         "temporal_jitter", "focal_error"]
-ZERO_SETS = [a for k in ZERO for a in ("--set", f"predict.oracle.{k}=0")]
+ZERO_SETS = [a for k in ZERO for a in ("--set", f"predict.oracle.{k}=0")] + ["--set", "predict.encoding=lossless"]
 
 
 def run(log, run_dir, *sets) -> None:
@@ -46,13 +46,21 @@ def mean_footprint(log) -> float:
     return float(np.mean([np.median(g.depth_m) / g.K[0, 0] for g in gt]))
 
 
+def test_compact_encoding_error_stays_a_small_fraction_of_a_pixel(exact_run, tmp_path, capsys):
+    """The default compact maps: the same error-free run is exact up to the encoding's bound (2**-11 of a point's
+    distance, schemas/tensor.py)."""
+    log, _ = exact_run
+    run(log, tmp_path / "compact", *ZERO_SETS[:-2])
+    m = evaluate(tmp_path / "compact", capsys)
+    foot = mean_footprint(log)
+    assert m["ate"] < 1e-4 and m["tracking_epe_within"] < 0.05 * foot and m["tracking_epe_within_dynamic"] < 0.05 * foot
+
+
 def test_error_free_predictor_gives_exact_poses_and_tracks_and_the_crossing_floor(exact_run, capsys):
     log, run_dir = exact_run
     m = evaluate(run_dir, capsys)
-    # Exact up to the stored maps' encoding error (at most 2**-11 of a point's distance, schemas/tensor.py):
-    # a small fraction of a pixel footprint.
+    assert m["ate"] < 1e-6 and m["tracking_epe_within"] < 1e-6 and m["tracking_epe_within_dynamic"] < 1e-6
     foot = mean_footprint(log)
-    assert m["ate"] < 1e-4 and m["tracking_epe_within"] < 0.05 * foot and m["tracking_epe_within_dynamic"] < 0.05 * foot
     # The floor of a hand-over: the nearest sample of the next chunk's first frame, about half a pixel
     # footprint from the true point for points visible there (docs/metrics.md).
     assert 0 < m["tracking_epe_cross"] <= foot, (m["tracking_epe_cross"], foot)

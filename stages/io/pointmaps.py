@@ -20,7 +20,8 @@ from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
 from schemas.mcap_io import (McapArtifactWriter, message_chunk_offsets, open_reader, read_chunk_messages,
                              read_metadata)
-from schemas.tensor import QDELTA_EPS, decode_tensor, encode_f16, encode_qdelta, f16_roundtrip, qdelta_step
+from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_qdelta, encode_tensor, f16_roundtrip,
+                            qdelta_step)
 
 INDEX_METADATA = "longdpm.pointmap_index"
 LAYOUT_VERSION = "2"
@@ -36,25 +37,31 @@ def preview_indices(h: int, w: int, max_points: int) -> np.ndarray:
 
 
 def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: ChunkPrediction,
-                     pairs: list[tuple[int, int]], provenance: dict, preview_points: int = 4000) -> None:
-    """Dense P_i(t) / C_i(t) for ``pairs`` plus Foxglove previews of every frame at its own time."""
+                     pairs: list[tuple[int, int]], provenance: dict, preview_points: int = 4000,
+                     lossless: bool = False) -> None:
+    """Dense P_i(t) / C_i(t) for ``pairs`` plus Foxglove previews of every frame at its own time (``lossless``:
+    float32 ``raw`` maps instead of the compact codecs, same layout)."""
     pos = {int(f): j for j, f in enumerate(chunk.frames)}
     H, W = chunk.shape_hw
     frame_id = chunk_frame(chunk.chunk)
     idx = preview_indices(H, W, preview_points)
     index: list[list] = []       # [kind, source, target, log_time_ns, message ordinal]
     # Each P_i(t) is coded against P_i(i) as the reader will decode it.
-    refs = {i: f16_roundtrip(pred.points[(i, i)]) for i, t in pairs if i == t}
+    refs = {} if lossless else {i: f16_roundtrip(pred.points[(i, i)]) for i, t in pairs if i == t}
     steps = {i: qdelta_step(r, QDELTA_EPS) for i, r in refs.items()}
     with McapArtifactWriter(path, provenance=provenance, chunk_per_message=True) as w:
         for i, t in pairs:
             lt = int(chunk.log_time_ns[pos[t]])
             meta = {"source_frame": i, "target_frame": t}
             P = pred.points[(i, t)]
-            payload = encode_f16(P, **meta) if i == t else encode_qdelta(P, refs[i], step=steps[i], **meta)
+            C = pred.confidence[(i, t)]
+            if lossless:
+                payload, conf = encode_tensor(P.astype(np.float32), **meta), encode_tensor(C.astype(np.float32), **meta)
+            else:
+                payload = encode_f16(P, **meta) if i == t else encode_qdelta(P, refs[i], step=steps[i], **meta)
+                conf = encode_f16(C, **meta)
             index.append(["points", i, t, lt, w.tensor_payload(topics.PRED_POINTS, payload, lt)])
-            index.append(["confidence", i, t, lt, w.tensor_payload(
-                topics.PRED_CONFIDENCE, encode_f16(pred.confidence[(i, t)], **meta), lt)])
+            index.append(["confidence", i, t, lt, w.tensor_payload(topics.PRED_CONFIDENCE, conf, lt)])
             if i != t:
                 continue
             j = pos[i]
