@@ -11,10 +11,13 @@ A message is ``uint32 little-endian header length | JSON header | array bytes``.
   else the array is stored ``raw``.
 - ``qdelta``: for a point map P_i(t) against its reference P_i(i) (decoded, float32): int16 steps
   ``q = round((P - R) / step)`` with ``step = eps * ||R||`` per pixel, byte-shuffled. Error bound per
-  coordinate: ``eps / 2 * ||R||`` (plus float32 rounding); with ``eps = 2**-10`` that is ``2**-11 * ||R||``,
-  the f16s bound at the source pixel's distance from the chunk origin. Static pixels move by less than a step
+  coordinate: ``eps / 2 * ||R||`` (plus float32 rounding); with the default ``eps = 2**-9`` that is
+  ``2**-10 * ||R||`` (9.8e-4 of the source pixel's distance from the chunk origin, about its depth). Static pixels move by less than a step
   between times and store zeros, which compress to almost nothing. When a step count would not fit in int16,
   the map is stored f16s instead. Decoding needs the reference: :func:`decode_tensor` takes it.
+- ``logq``: for positive arrays (confidences): uint16 steps of ``log2(x)`` of size ``delta``, byte-shuffled.
+  Relative error bound ``2**(delta / 2) - 1``: 0.27 % for the default ``delta = 2**-7``. Downstream stages use
+  confidences through their ordering and relative thresholds, which this keeps.
 
 Channels with this encoding have no schema, so Foxglove lists them without trying to decode them; every dense
 channel has a Foxglove-viewable preview beside it.
@@ -30,7 +33,8 @@ import numpy as np
 
 MESSAGE_ENCODING = "longdpm.tensor"
 F16_MAX = 65000.0
-QDELTA_EPS = 2.0 ** -10
+QDELTA_EPS = 2.0 ** -9
+LOGQ_DELTA = 2.0 ** -7
 
 
 def _pack(header: dict[str, Any], payload: bytes) -> bytes:
@@ -97,6 +101,16 @@ def encode_qdelta(array: np.ndarray, reference: np.ndarray, eps: float = QDELTA_
     return _pack(h, _shuffle(q.astype("<i2")))
 
 
+def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> bytes:
+    """``logq`` of a positive array (falls back to ``f16s`` if any value is not positive and finite)."""
+    a = np.asarray(array, np.float32)
+    if not (np.isfinite(a).all() and (a > 0).all()):
+        return encode_f16(a, **meta)
+    q = np.rint(np.log2(a) / np.float32(delta)) + 32768
+    h = {"dtype": "<f4", "shape": list(a.shape), "codec": "logq", "delta": delta, **meta}
+    return _pack(h, _shuffle(np.clip(q, 0, 65535).astype("<u2")))
+
+
 def read_header(data: bytes) -> tuple[dict[str, Any], int]:
     (n,) = struct.unpack_from("<I", data, 0)
     return json.loads(bytes(data[4 : 4 + n])), 4 + n
@@ -122,4 +136,7 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None,
         q *= step if step is not None and header["eps"] == QDELTA_EPS else qdelta_step(reference, header["eps"])
         q += reference
         return q, header
+    if codec == "logq":
+        q = _unshuffle(data, off, "<u2", shape).astype(np.float32) - 32768
+        return np.exp2(q * np.float32(header["delta"])).astype(np.float32), header
     raise ValueError(f"unknown longdpm.tensor codec {codec!r}; this file was written by a newer longdpm")

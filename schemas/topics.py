@@ -18,7 +18,7 @@ GT_PREFIX = "/gt/"
 # Pipeline outputs.
 PRED_POINTS = "/longdpm/predict/points_xyz_chunk"  # longdpm.tensor float32 (H, W, 3), one per (source, target)
 PRED_CONFIDENCE = "/longdpm/predict/confidence"    # longdpm.tensor float32 (H, W), one per (source, target)
-PRED_CONFIDENCE_IMAGE = "/longdpm/predict/confidence_image"  # foxglove.RawImage mono8 preview (i == t)
+PRED_CONFIDENCE_IMAGE = "/longdpm/predict/confidence_image"  # foxglove.CompressedImage jpeg preview (i == t)
 PRED_CLOUD = "/longdpm/predict/cloud"              # foxglove.PointCloud preview in the chunk frame
 PRED_CAMERA = "/longdpm/predict/T_chunk_cam"       # foxglove.FrameTransform chunk -> camera
 PRED_CALIBRATION = "/longdpm/predict/calibration"  # foxglove.CameraCalibration (predicted intrinsics)
@@ -28,7 +28,7 @@ REGISTER_PAIR = "/longdpm/register/pair"           # json: the pair's Sim(3), fa
 
 WORLD_CLOUD = "/longdpm/world/cloud"               # foxglove.PointCloud, decimated, frame world
 WORLD_CAMERA = "/longdpm/world/T_world_cam"        # foxglove.FrameTransform world -> camera
-WORLD_CONFIDENCE_IMAGE = "/longdpm/world/confidence_image"  # foxglove.RawImage mono8
+WORLD_CONFIDENCE_IMAGE = "/longdpm/world/confidence_image"  # foxglove.CompressedImage jpeg
 WORLD_CALIBRATION = "/longdpm/world/calibration"   # foxglove.CameraCalibration
 WORLD_IMAGE = "/longdpm/world/image"               # foxglove.CompressedImage (the source frame, for overlay)
 WORLD_TRACKS = "/longdpm/world/tracks"             # foxglove.SceneUpdate: trajectories as line strips, by id

@@ -56,7 +56,7 @@ class FuseParams(StageParams):
 
 class FuseStage(Stage):
     name = "fuse"
-    version = "3"
+    version = "4"
     Params = FuseParams
     upstream = ("chunk", "predict", "register", "associate")
     unit_kind = "video"
@@ -66,7 +66,7 @@ class FuseStage(Stage):
                "world": ArtifactSpec("world.mcap", "mcap", "Foxglove view: clouds, cameras, images, tracks")}
 
     def run(self, ctx: StageContext) -> dict:
-        from stages.io.pointmaps import preview_indices, read_cameras, read_pointmaps
+        from stages.io.pointmaps import confidence_image, preview_indices, read_cameras, read_pointmaps
         from stages.io.source_log import SourceLog
 
         from stages.io.chunks import chunk_ranges
@@ -116,8 +116,7 @@ class FuseStage(Stage):
                                                                   rgb.reshape(-1, 3)[idx], WORLD_FRAME, lt), lt)
                     w.protobuf(topics.WORLD_CAMERA, fx.frame_transform(T_world_cam[f], WORLD_FRAME, CAMERA_FRAME,
                                                                        lt), lt)
-                    w.protobuf(topics.WORLD_CONFIDENCE_IMAGE,
-                               fx.raw_image(fx.confidence_preview(conf), "mono8", CAMERA_FRAME, lt), lt)
+                    w.protobuf(topics.WORLD_CONFIDENCE_IMAGE, confidence_image(conf, lt), lt)
                     w.protobuf(topics.WORLD_CALIBRATION, fx.camera_calibration(K[j], W, H, CAMERA_FRAME, lt), lt)
                     ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
                     w.protobuf(topics.WORLD_IMAGE, fx.compressed_image(jpg.tobytes(), "jpeg", CAMERA_FRAME, lt), lt)

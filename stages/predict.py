@@ -38,8 +38,8 @@ class PredictParams(StageParams):
     preview_points: int = 4000
     """Points per frame in the Foxglove preview cloud of pointmaps.mcap."""
     encoding: Literal["compact", "lossless"] = "compact"
-    """How dense maps are stored: compact (float16 / quantised deltas, every coordinate within 2**-11 of the
-    point's distance, schemas/tensor.py) or lossless float32 (about 3x the bytes)."""
+    """How dense maps are stored: compact (float16 / quantised deltas, every coordinate within 2**-10 of the
+    point's distance, confidences within 0.27 %; schemas/tensor.py) or lossless float32 (about 4x the bytes)."""
     track_every: int = Field(5, ge=0)
     """Every this many video frames, the frame's dense tracks P_f(t) to the chunk's end are stored (the dense
     tracking snippets start there, as in the paper's protocol); 0 stores only the reference row."""
@@ -121,7 +121,7 @@ def predictor_requirements(params: PredictParams, source) -> str | None:
 
 class PredictStage(Stage):
     name = "predict"
-    version = "2"
+    version = "3"
     Params = PredictParams
     upstream = ("chunk",)
     unit_kind = "chunk"

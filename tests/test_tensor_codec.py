@@ -48,7 +48,24 @@ def test_qdelta_error_bound(scale, motion, seed):
         assert np.all(np.abs(y - x) <= QDELTA_EPS / 2 * norm + 1e-6 * np.abs(x) + 1e-30)
     else:  # the steps would overflow int16: the map is stored f16s
         assert np.all(np.abs(y - x) <= 2.0 ** -11 * np.abs(x) + 2.0 ** -25)
-    assert np.all(np.abs(y - x) <= 2.0 ** -11 * np.maximum(norm, np.abs(x)) + 1e-6 * np.abs(x) + 2.0 ** -25)
+    assert np.all(np.abs(y - x) <= 2.0 ** -10 * np.maximum(norm, np.abs(x)) + 1e-6 * np.abs(x) + 2.0 ** -25)
+
+
+@settings(max_examples=60, deadline=None)
+@given(scale=st.sampled_from([1e-30, 1e-3, 1.0, 1.14, 40.0, 1e30]), seed=st.integers(0, 2**31 - 1))
+def test_logq_relative_error_bound_and_order(scale, seed):
+    from schemas.tensor import LOGQ_DELTA, encode_logq
+
+    rng = np.random.default_rng(seed)
+    c = (scale * (1 + rng.exponential(1.0, (9, 11)))).astype(np.float32)
+    y, header = decode_tensor(encode_logq(c))
+    assert header["codec"] == "logq"
+    assert np.all(np.abs(y / c - 1) <= 2 ** (LOGQ_DELTA / 2) - 1 + 1e-6)
+    order = np.argsort(c, axis=None, kind="stable")
+    assert np.all(np.diff(y.reshape(-1)[order]) >= 0)          # never reorders confidences
+    bad = c.copy()
+    bad[0, 0] = 0.0
+    assert read_header(encode_logq(bad))[0].get("codec", "raw") != "logq"     # non-positive: f16s or raw
 
 
 def test_static_pixels_store_zero_steps_and_compress():
@@ -140,5 +157,5 @@ def test_older_artifacts_are_recomputed_with_a_clear_cause_never_misread(tiny_lo
     capsys.readouterr()
     assert main(["run", str(log), "--out", str(run), "--progress", "off"]) == 0
     out = capsys.readouterr().out
-    assert "predict: stale (code version 1 -> 2): executed 1, cached 2" in out
+    assert "predict: stale (code version 1 -> 3): executed 1, cached 2" in out
     assert len(read_pointmaps(old)) > 10

@@ -47,7 +47,7 @@ def mean_footprint(log) -> float:
 
 
 def test_compact_encoding_error_stays_a_small_fraction_of_a_pixel(exact_run, tmp_path, capsys):
-    """The default compact maps: the same error-free run is exact up to the encoding's bound (2**-11 of a point's
+    """The default compact maps: the same error-free run is exact up to the encoding's bound (2**-10 of a point's
     distance, schemas/tensor.py)."""
     log, _ = exact_run
     run(log, tmp_path / "compact", *ZERO_SETS[:-2])

@@ -1,8 +1,8 @@
 """Read and write the predict stage's dense output (``pointmaps.mcap``) and camera table.
 
-Layout (version 2): every dense map is its own zstd MCAP chunk. P_i(i) and every confidence are ``f16s``; P_i(t)
-for t != i is ``qdelta`` against the decoded P_i(i) (``schemas/tensor.py`` states both error bounds: at most
-2**-11 of the source pixel's distance from the chunk origin per coordinate). A metadata record
+Layout (version 2): every dense map is its own zstd MCAP chunk. P_i(i) is ``f16s``, P_i(t) for t != i is
+``qdelta`` against the decoded P_i(i), confidences are ``logq`` (``schemas/tensor.py`` states the bounds: every
+coordinate within 2**-10 of the source pixel's distance from the chunk origin, confidences within 0.27 %). A metadata record
 ``longdpm.pointmap_index`` lists (kind, source, target, log time, message ordinal), so a reader that wants k
 maps decompresses those k (plus the P_i(i) references of the qdelta ones) and nothing else.
 """
@@ -20,13 +20,22 @@ from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
 from schemas.mcap_io import (McapArtifactWriter, message_chunk_offsets, open_reader, read_chunk_messages,
                              read_metadata)
-from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_qdelta, encode_tensor, f16_roundtrip,
+from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_tensor, f16_roundtrip,
                             qdelta_step)
 
 INDEX_METADATA = "longdpm.pointmap_index"
 LAYOUT_VERSION = "2"
 from schemas.tables import column, make_table, pose_columns, poses_from_columns, read_table, write_table
 from stages.predictors.base import ChunkInput, ChunkPrediction
+
+
+def confidence_image(confidence: np.ndarray, log_time_ns: int):
+    """The Foxglove confidence preview as a JPEG ``foxglove.CompressedImage``: confidences are noisy, so a raw
+    mono8 image did not compress and was a tenth of a chunk's bytes."""
+    import cv2
+
+    ok, jpg = cv2.imencode(".jpg", fx.confidence_preview(confidence), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return fx.compressed_image(jpg.tobytes(), "jpeg", CAMERA_FRAME, log_time_ns)
 
 
 def preview_indices(h: int, w: int, max_points: int) -> np.ndarray:
@@ -59,7 +68,7 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
                 payload, conf = encode_tensor(P.astype(np.float32), **meta), encode_tensor(C.astype(np.float32), **meta)
             else:
                 payload = encode_f16(P, **meta) if i == t else encode_qdelta(P, refs[i], step=steps[i], **meta)
-                conf = encode_f16(C, **meta)
+                conf = encode_logq(C, **meta)
             index.append(["points", i, t, lt, w.tensor_payload(topics.PRED_POINTS, payload, lt)])
             index.append(["confidence", i, t, lt, w.tensor_payload(topics.PRED_CONFIDENCE, conf, lt)])
             if i != t:
@@ -69,8 +78,7 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
             rgb = chunk.rgb[j].reshape(-1, 3)[idx]
             w.protobuf(topics.PRED_CLOUD, fx.point_cloud(pts, rgb, frame_id, lt), lt)
             w.protobuf(topics.PRED_CAMERA, fx.frame_transform(pred.T_chunk_cam[j], frame_id, CAMERA_FRAME, lt), lt)
-            w.protobuf(topics.PRED_CONFIDENCE_IMAGE,
-                       fx.raw_image(fx.confidence_preview(pred.confidence[(i, t)]), "mono8", CAMERA_FRAME, lt), lt)
+            w.protobuf(topics.PRED_CONFIDENCE_IMAGE, confidence_image(pred.confidence[(i, t)], lt), lt)
             w.protobuf(topics.PRED_CALIBRATION, fx.camera_calibration(pred.K[j], W, H, CAMERA_FRAME, lt), lt)
         w.metadata(INDEX_METADATA, {"version": LAYOUT_VERSION, "maps": json.dumps(index)})
     write_table(table_path, make_table("cameras", {

@@ -3,6 +3,15 @@
 No learned model: the chunk's geometry comes from the sensor depth, its motion from OpenCV DIS optical flow.
 Per chunk of S frames (local index j = 0..S-1):
 
+0. Working resolution. A log whose longer side exceeds ``work_max_side`` is processed at that size: images
+   area-averaged, depth block-averaged (the block's nearest surface where it straddles a discontinuity, so no
+   mixed depth), intrinsics scaled (fx, fy by the factor s, cx, cy to (c + 0.5) s - 0.5). Steps 1-5 run there
+   (their pixel-valued params are working pixels); the point maps and confidences (step 6) are at the log's
+   resolution: P_i(i) is the log's depth lifted with the log's K, a tracked P_i(t) the log's depth at the working
+   track's end (read bilinearly at the log pixel's working position, scaled back to log pixels), dead where that
+   depth is invalid or off the working track's surface (``track_jump_rel``); flags, residuals, fb errors and the
+   static hold are those of the working pixel the log pixel lies in.
+
 1. Flow. DIS (``dis_preset``) between consecutive grey frames, forward F_j (j -> j+1) and backward B_j
    (j+1 -> j). A vector is kept when the opposite flow sampled at its end point brings it back within
    ``fb_threshold_px + fb_threshold_rel |F|`` (forward-backward consistency; fails at occlusions, out-of-view
@@ -380,10 +389,10 @@ class _Resample:
             return self.nearest(m.view(np.uint8)).view(bool)
         return cv2.remap(m, self.ux, self.uy, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
 
-    def to_full(self, u: np.ndarray, axis: int) -> np.ndarray:
-        """Working pixel coordinates along axis 0 (x) or 1 (y) -> the log's: x = (u + 0.5) / s - 0.5."""
-        s = np.float32(1.0 / self.scale[axis])
-        return (u + np.float32(0.5)) * s - np.float32(0.5)
+    def to_full(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) working pixel positions -> the log's: x = (u + 0.5) / s - 0.5 (and y)."""
+        sx, sy = self.scale
+        return cv2.transform(uv, np.array([[1 / sx, 0.0, 0.5 / sx - 0.5], [0.0, 1 / sy, 0.5 / sy - 0.5]]))
 
 
 def _rays(Kinv: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -620,32 +629,29 @@ class RgbdFlowPredictor:
         K = to_work @ np.asarray(chunk.K, np.float64)
         return dataclasses.replace(chunk, rgb=rgb, depth_m=depth, K=K), (sx, sy)
 
-    def _depth_maps(self, depth_m: np.ndarray, K: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """depth (S, H, W) float32 filled / clamped, depth_ok (S, H, W), edge (S, H, W) and camera-frame points
-        (S, 3, H, W) float32 of raw depth_m (S, H, W) metres with intrinsics K (S, 3, 3)."""
+    def _depth_maps(self, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """depth (S, H, W) float32 filled / clamped, depth_ok (S, H, W) and edge (S, H, W) of raw depth_m
+        (S, H, W) metres."""
         p = self.p
-        S, H, W = depth_m.shape
         raw = np.nan_to_num(np.asarray(depth_m, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
         measured = raw >= max(p.min_depth_m, 1e-6)
         depth_ok = measured & (raw <= p.max_depth_m)
         fallback = float(np.median(raw[depth_ok])) if depth_ok.any() else 1.0
-        gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-        depth = np.empty((S, H, W), np.float32)
-        edge = np.empty((S, H, W), bool)
-        cams = np.empty((S, 3, H, W), np.float32)
-        for j in range(S):
+        depth = np.empty(raw.shape, np.float32)
+        edge = np.empty(raw.shape, bool)
+        for j in range(raw.shape[0]):
             depth[j] = _fill_nearest(np.minimum(raw[j], p.max_depth_m), measured[j], fallback)
             edge[j] = _edges(depth[j], p.edge_threshold_rel)
-            cams[j] = _lift(depth[j], gx, gy, np.linalg.inv(K[j]))
-        return depth, depth_ok, edge, cams
+        return depth, depth_ok, edge
 
     def _prepare(self, chunk: ChunkInput) -> RgbdFlowState:
         """The state's per-frame maps of ``chunk`` (at the working resolution: ``_working``'s chunk)."""
         p = self.p
-        S = chunk.rgb.shape[0]
+        S, H, W = chunk.rgb.shape[:3]
         K = np.asarray(chunk.K, np.float64)
-        depth, depth_ok, edge, cams = self._depth_maps(chunk.depth_m, K)
+        depth, depth_ok, edge = self._depth_maps(chunk.depth_m)
+        gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+        cams = np.stack([_lift(depth[j], gx, gy, np.linalg.inv(K[j])) for j in range(S)])
         normals = np.stack([_normals(cams[j], depth_ok[j] & ~edge[j], p.normal_step_px) for j in range(S)])
         grey = np.stack([cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2GRAY) for im in chunk.rgb])
         return RgbdFlowState(T_chunk_cam=np.tile(np.eye(4), (S, 1, 1)), grey=grey, depth=depth, depth_ok=depth_ok,
@@ -1100,53 +1106,71 @@ class RgbdFlowPredictor:
             for t, r in snap_residual.items():
                 held[(i, t)] = results[(i, t)][1] & still & (r < p.static_snap_rel)
 
+        own: dict[int, np.ndarray] = {}  # local j -> (H, W, 3) P_j(j) in the chunk frame
         if scale is None:
-            K = st.K
-            depth_ok, edge, cams, dynamic, res = st.depth_ok, st.edge, st.cams, st.dynamic, st.residual
-            own = {}
+            depth_ok, edge, dynamic, res = st.depth_ok, st.edge, st.dynamic, st.residual
+
+            planes: dict[int, np.ndarray] = {}  # local j -> (3, H, W) P_j(j)
+
+            def own_planes(j: int) -> np.ndarray:
+                if j not in planes:
+                    planes[j] = _transform(T[j], st.cams[j])
+                return planes[j]
+
+            def own_point(j: int) -> np.ndarray:
+                if j not in own:
+                    P = own_planes(j)
+                    own[j] = cv2.merge([P[0], P[1], P[2]])
+                return own[j]
 
             def tracked(key: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                """(H, W, 3) P_i(t) of the tracked pixels (P_i(i) where held), ok, edge_t, err (local i, t)."""
                 X, ok, edge_t, err = results.pop(key)
                 keep = held.get(key)
-                return (X if keep is None else np.where(keep[None], own_point(key[0]), X)), ok, edge_t, err
+                if keep is not None:
+                    X = np.where(keep[None], own_planes(key[0]), X)
+                return cv2.merge([X[0], X[1], X[2]]), ok, edge_t, err
         else:
-            K = np.asarray(chunk.K, np.float64)
-            _, depth_ok, edge, cams = self._depth_maps(chunk.depth_m, K)
+            Kf = np.asarray(chunk.K, np.float64)
+            fdepth, depth_ok, edge = self._depth_maps(chunk.depth_m)
             up = _Resample(chunk.shape_hw, scale)
             # the log's pixels read the working results at their positions: the flags and residuals of the
             # working pixel they lie in, the track ends bilinearly (a moving region's tracks are smooth)
             dynamic = np.stack([up.nearest(d) for d in st.dynamic]) & depth_ok & ~edge
             res = np.stack([up.nearest(r) for r in st.residual])
-            fprobe = np.where(depth_ok, np.where(edge, -cams[:, 2], cams[:, 2]), np.float32(0.0))
-            own = {}
+            fprobe = np.where(depth_ok, np.where(edge, -fdepth, fdepth), np.float32(0.0))
+            fy_, fx_ = np.mgrid[:fdepth.shape[1], :fdepth.shape[2]].astype(np.float32)
+
+            def lifted(j: int, K_: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+                """(H, W, 3) chunk-frame points of depth z at pixels (x, y) of camera j with intrinsics K_."""
+                M = np.hstack([T[j][:3, :3] @ np.linalg.inv(K_), T[j][:3, 3:]])
+                return cv2.transform(cv2.merge([x * z, y * z, z]), M)
+
+            def own_point(j: int) -> np.ndarray:
+                if j not in own:
+                    own[j] = lifted(j, Kf[j], fx_, fy_, fdepth[j])
+                return own[j]
 
             def tracked(key: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
                 """P_i(t) at the log's pixels: the working track's end (bilinear), the log's depth there (lifted
-                along the same ray, as the working K maps the log's rays), dead where that depth is invalid or
-                off the working track's surface (track_jump_rel; a track end read across a motion boundary),
-                unless held at P_i(i) (then the depth at the end is not used)."""
+                along the same ray: the working K maps the log's rays), dead where that depth is invalid or off
+                the working track's surface (track_jump_rel; a track end read across a motion boundary), unless
+                held at P_i(i) (then the depth at the end is not used)."""
                 end, ok_w, z_w, err_w = results.pop(key)
-                jt = key[1]
+                i, jt = key
                 e = up.linear(end)
-                xw, yw = e[..., 0], e[..., 1]
                 keep = held.get(key)
                 nn = up.nearest(cv2.merge([ok_w.astype(np.float32), z_w, err_w,
                                            np.zeros_like(z_w) if keep is None else keep.astype(np.float32)]))
-                zs = cv2.remap(fprobe[jt], up.to_full(xw, 0), up.to_full(yw, 1), cv2.INTER_NEAREST,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                zs = cv2.remap(fprobe[jt], up.to_full(e), None, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                               borderValue=0)
                 z = np.abs(zs)
                 hold = nn[..., 3] > 0.5
                 ok = (nn[..., 0] > 0.5) & (hold | ((zs != 0) & (np.abs(z - nn[..., 1])
                                                              <= np.float32(p.track_jump_rel) * nn[..., 1])))
-                X = _transform(T[jt], lift(z, _rays(Kinv[jt], xw, yw)))
-                X = np.where(hold[None], own_point(key[0]), X)
+                X = lifted(jt, st.K[jt], e[..., 0], e[..., 1], z)
+                X = np.where(hold[..., None], own_point(i), X)
                 return X, ok, zs < 0, np.ascontiguousarray(nn[..., 2])
-
-        def own_point(j: int) -> np.ndarray:
-            """(3, H, W) P_j(j) in the chunk frame (local frame j)."""
-            if j not in own:
-                own[j] = _transform(T[j], cams[j])
-            return own[j]
 
         points, confidence = {}, {}
         f32 = np.float32
@@ -1162,7 +1186,7 @@ class RgbdFlowPredictor:
             if gi == gt_:
                 x = np.where(src_ok, base - np.where(edge[gi], f32(p.conf_edge_penalty), f32(0.0)),
                              f32(p.conf_invalid))
-                P = own_point(gi)
+                P = own_point(gi).copy()
             else:
                 X, ok, edge_t, err = tracked((gi, gt_))
                 x = base - f32(p.conf_fb_scale) * err - f32(p.conf_track_scale * abs(gt_ - gi))
@@ -1172,8 +1196,8 @@ class RgbdFlowPredictor:
                 lost = np.where(src_ok, f32(p.conf_lost) - np.where(dynamic[gi], f32(p.conf_dynamic_penalty),
                                                                         f32(0.0)), f32(p.conf_invalid))
                 x = np.where(ok & src_ok, x, np.minimum(x, np.where(ok, f32(p.conf_lost), lost)))
-                P = np.where(ok[None], X, own_point(gi))
-            points[(i, t)] = cv2.merge([P[0], P[1], P[2]])
+                P = np.where(ok[..., None], X, own_point(gi))
+            points[(i, t)] = P
             confidence[(i, t)] = f32(1.0) + np.exp(np.clip(x, f32(-20.0), f32(20.0)))
         pred = ChunkPrediction(T_chunk_cam=T.copy(), K=np.asarray(chunk.K, np.float64).copy(), points=points,
                                confidence=confidence)
