@@ -29,7 +29,7 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
 def _add_keep_arg(p: argparse.ArgumentParser, default: str) -> None:
     p.add_argument("--keep", choices=["all", "results"], default=default,
                    help="what the run directory keeps afterwards: all, or results (every table and fuse/video/*; "
-                   "predict's overlap maps and register's overlays go, recomputed when register or associate "
+                   "predict's overlap maps and register's overlays go, recomputed when register "
                    f"reruns; default {default})")
 
 
