@@ -75,11 +75,12 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=192)
     ap.add_argument("--height", type=int, default=144)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--configs", nargs="+", default=["serial", "1", "2"], choices=["serial", "1", "2"])
     args = ap.parse_args()
     paths = make_logs(args.out / "logs", args.videos, args.frames, args.width, args.height)
-    rows: dict[str, list[dict]] = {"serial": [], "1": [], "2": []}
+    rows: dict[str, list[dict]] = {c: [] for c in args.configs}
     for rep in range(args.repeats):
-        for config in ("serial", "1", "2"):
+        for config in args.configs:
             store = args.out / f"store-{config}-{rep}"
             shutil.rmtree(store, ignore_errors=True)
             if config == "serial":
@@ -94,15 +95,14 @@ def main() -> int:
             shutil.rmtree(store, ignore_errors=True)
             print(config, rep, json.dumps(rows[config][-1]), flush=True)
     med = {k: statistics.median(r["wall_s"] for r in v) for k, v in rows.items()}
-    n_units = rows["1"][0]["units"]
-    result = {
-        "videos": args.videos, "frames": args.frames, "size": f"{args.width}x{args.height}", "units": n_units,
-        "wall_s": med, "speedup_2_over_1": med["1"] / med["2"],
-        "dask_cost_per_task_ms": 1000 * (med["1"] - med["serial"]) / n_units,
-        "worker_peak_rss_mb": {k: max(max(r["rss"].values()) for r in rows[k]) for k in ("1", "2")},
-        "overlap_share_2_workers": statistics.median(r["overlap"] for r in rows["2"]),
-        "repeats": args.repeats,
-    }
+    result = {"videos": args.videos, "frames": args.frames, "size": f"{args.width}x{args.height}",
+              "wall_s": med, "repeats": args.repeats}
+    if "1" in rows and "2" in rows:
+        result["speedup_2_over_1"] = med["1"] / med["2"]
+        result["overlap_share_2_workers"] = statistics.median(r["overlap"] for r in rows["2"])
+    if "1" in rows and "serial" in rows:
+        result["dask_cost_per_task_ms"] = 1000 * (med["1"] - med["serial"]) / rows["1"][0]["units"]
+    result["worker_peak_rss_mb"] = {k: max(max(r["rss"].values()) for r in rows[k]) for k in rows if k != "serial"}
     (args.out / "batch.json").write_text(json.dumps({"result": result, "rows": rows}, indent=2))
     print(json.dumps(result, indent=2))
     return 0
