@@ -106,7 +106,7 @@ def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> by
     a = np.asarray(array, np.float32)
     if not (np.isfinite(a).all() and (a > 0).all()):
         return encode_f16(a, **meta)
-    q = np.rint(np.log2(a) / np.float32(delta)) + 32768
+    q = np.rint(np.log2(a.astype(np.float64)) / delta) + 32768   # float64: log2 of large values keeps its digits
     h = {"dtype": "<f4", "shape": list(a.shape), "codec": "logq", "delta": delta, **meta}
     return _pack(h, _shuffle(np.clip(q, 0, 65535).astype("<u2")))
 
@@ -137,6 +137,6 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None,
         q += reference
         return q, header
     if codec == "logq":
-        q = _unshuffle(data, off, "<u2", shape).astype(np.float32) - 32768
-        return np.exp2(q * np.float32(header["delta"])).astype(np.float32), header
+        q = _unshuffle(data, off, "<u2", shape).astype(np.float64) - 32768
+        return np.exp2(q * header["delta"]).astype(np.float32), header
     raise ValueError(f"unknown longdpm.tensor codec {codec!r}; this file was written by a newer longdpm")
