@@ -3,6 +3,12 @@
 from __future__ import annotations
 
 
+def first_line(e: BaseException) -> str:
+    """``Type: first line of the message``, for wrapping a third-party error into one of ours."""
+    text = str(e).strip()
+    return f"{type(e).__name__}: {text.splitlines()[0] if text else ''}".rstrip(": ")
+
+
 class LongdpmError(Exception):
     """Base of every error the CLI turns into one line and exit code 1."""
 

@@ -32,6 +32,17 @@ class Runtime(BaseModel):
     """Progress bars on stderr: "auto" shows them when stderr is a terminal."""
 
 
+def json_values(v: dict[str, Any], name: str) -> dict[str, Any]:
+    """``v`` unchanged if it is plain JSON (it is hashed and passed to user code); else a ValueError naming ``name``."""
+    import json
+
+    try:
+        json.dumps(v, allow_nan=False)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} must be plain JSON values ({e})") from e
+    return v
+
+
 def describe_fields(model: type[BaseModel]) -> dict[str, str]:
     """field name -> one-line description (the docstring under each field)."""
     return {name: (f.description or "").strip().split("\n")[0] for name, f in model.model_fields.items()}

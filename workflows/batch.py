@@ -24,11 +24,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from pipeline import config as config_mod
-from pipeline.errors import InputError, LongdpmError
+from pipeline.errors import InputError, LongdpmError, first_line
 from pipeline.params import Runtime
 from workflows.driver import VideoJob, drive
 from workflows.graph import STAGES, sections
-from workflows.local import RunSetup, check_predictor_inputs, resolve_source
+from workflows.local import setup_source
 from workflows.units import UnitResult
 
 VIDEOS = "videos"
@@ -64,15 +64,11 @@ def video_dir(store: Path, path: str, sha256: str) -> Path:
 
 def setup_jobs(paths: list[str], store: Path, params: dict, runtime: Runtime) -> list[VideoJob]:
     """One job per input; a log that cannot be read fails its own job with one line, and nothing else."""
-    from pipeline.store import RunStore
-
     jobs = []
     for path in paths:
         job = VideoJob(name=path, runtime=runtime)
         try:
-            source = resolve_source(path, params["source"])
-            check_predictor_inputs(params["predict"], source)
-            job.rs = RunSetup(RunStore(video_dir(store, path, source.sha256)), source, params)
+            job.rs = setup_source(path, params, lambda source: video_dir(store, path, source.sha256))
         except LongdpmError as e:
             job.error = str(e).splitlines()[0]
         jobs.append(job)
@@ -212,7 +208,7 @@ def run_batch(inputs: list[str], opts: BatchOptions, echo: Callable[[str], None]
             try:
                 metrics[name] = fut.result()
             except Exception as e:  # noqa: BLE001 - a failed evaluation never fails the video
-                metrics[name] = {"error": dask_exec.one_line(e)}
+                metrics[name] = {"error": first_line(e)}
     finally:
         client.close()
         if cluster is not None:

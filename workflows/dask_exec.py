@@ -14,7 +14,7 @@ import os
 import time
 from typing import Any
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, first_line
 from workflows.units import UnitResult, UnitTask, run_unit
 
 
@@ -63,17 +63,13 @@ def local_cluster(workers: int, gpu_workers: int, dashboard: bool = False):
     return SpecCluster(workers=spec, scheduler=scheduler, silence_logs=logging.ERROR, name="longdpm")
 
 
-def one_line(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    return f"{type(e).__name__}: {text[0] if text else ''}".rstrip(": ")
-
-
 class DaskExecutor:
     """Submits unit tasks to a ``distributed.Client``; results come back as they finish."""
 
     def __init__(self, client):
         self.client = client
         self.futures: dict[str, Any] = {}
+        self._tasks: dict[str, UnitTask] = {}
         self._pending: dict[str, Any] = {}
         self._failed_now: list[tuple[str, UnitResult]] = []
         self._failed_keys: set[str] = set()
@@ -101,8 +97,7 @@ class DaskExecutor:
             resources = dict(t.resources) or ({"CPU": 1} if self.cpu_resource else None)
             fut = self.client.submit(run_unit, t, *[self.futures[d] for d in deps[key]], key=key,
                                      resources=resources, pure=False)
-            self.futures[key] = fut
-            self._pending[key] = fut
+            self.futures[key], self._pending[key], self._tasks[key] = fut, fut, t
 
     def _fail(self, key: str, t: UnitTask, error: str, skipped: bool) -> None:
         self._failed_keys.add(key)
@@ -123,11 +118,11 @@ class DaskExecutor:
         for fut in done:
             key = fut.key
             self._pending.pop(key, None)
-            stage, unit = key.split("-", 1)[0], key.split("-", 1)[1].rsplit("-", 1)[0]
             if fut.status == "finished":
                 r = fut.result()
             else:  # the unit's worker died too often (KilledWorker), or the task could not be deserialised
-                r = UnitResult(stage, unit, ok=False, error=f"the Dask task failed: {one_line(fut.exception())}")
+                t = self._tasks[key]
+                r = UnitResult(t.stage, t.key, ok=False, error=f"the Dask task failed: {first_line(fut.exception())}")
             if not r.ok:
                 self._failed_keys.add(key)
             out.append((key, r))
@@ -137,6 +132,7 @@ class DaskExecutor:
         for k in keys:
             self.futures.pop(k, None)
             self._pending.pop(k, None)
+            self._tasks.pop(k, None)
 
 
 def connect(scheduler: str | None, workers: int | None, gpu_workers: int | None, dashboard: bool):
@@ -147,7 +143,7 @@ def connect(scheduler: str | None, workers: int | None, gpu_workers: int | None,
         try:
             client = Client(scheduler, timeout="20s")
         except OSError as e:
-            raise ConfigError(f"cannot reach the Dask scheduler at {scheduler} ({one_line(e)}); start it with "
+            raise ConfigError(f"cannot reach the Dask scheduler at {scheduler} ({first_line(e)}); start it with "
                               "`dask scheduler` and pass its tcp://HOST:PORT") from e
         return client, None
     n = workers or os.cpu_count() or 1

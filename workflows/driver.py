@@ -107,18 +107,13 @@ def _force_pruned(job: VideoJob, tasks: list[UnitTask]) -> list[UnitTask]:
     """A predict unit ``longdpm gc --keep results`` pruned is fresh (same fingerprint) but lacks the overlap maps:
     re-execute it, before its dependents, when a register unit reading it reruns. Associate and fuse read only
     kept maps (reference rows, own-frame maps), so their reruns never recompute predict."""
-    needed: dict[str, str] = {}
-    for name in ("register",):
-        for u in job.planned.get(name, []):
-            if u.state != "fresh":
-                for d in u.deps:
-                    if d.stage == "predict":
-                        needed.setdefault(d.key, name)
+    needed = {d.key for u in job.planned.get("register", []) if u.state != "fresh"
+              for d in u.deps if d.stage == "predict"}
     forced = []
     for u in job.planned.get("predict", []):
         m = job.rs.store.manifest("predict", u.key) if u.state == "fresh" and u.key in needed else None
         if m is not None and m.extra.get("kept") == "results":
-            u.state, u.cause = "stale", f"pruned by `longdpm gc --keep results`; {needed[u.key]} needs its overlap maps"
+            u.state, u.cause = "stale", "pruned by `longdpm gc --keep results`; register needs its overlap maps"
             forced.append(_task(job, u))
     if not forced:
         return tasks

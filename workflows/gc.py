@@ -30,6 +30,7 @@ from schemas import topics
 from schemas.mcap_io import McapArtifactWriter, message_chunk_offsets, open_reader, read_chunk_messages
 from schemas.pairs import required_pairs
 from schemas.tensor import MESSAGE_ENCODING as TENSOR_ENCODING
+from workflows.graph import STAGES
 
 Keep = Literal["all", "results"]
 KEEP_POLICIES: tuple[str, ...] = ("all", "results")
@@ -37,14 +38,13 @@ KEPT = "kept"
 """Manifest ``extra`` key a pruned unit carries (value: the policy)."""
 GC_METADATA = "longdpm.gc"
 """MCAP metadata record of a pruned pointmaps.mcap: which policy dropped maps, so a file opened alone says so."""
-STAGE_NAMES = ("chunk", "predict", "register", "associate", "fuse")
 
 
 def stage_bytes(run_dir: str | Path) -> dict[str, int]:
     """Bytes of the committed files under each stage's folder (staging leftovers and eval/ not counted)."""
     root = Path(run_dir)
     out = {}
-    for name in STAGE_NAMES:
+    for name in (s.name for s in STAGES):
         total = 0
         for dirpath, dirnames, filenames in os.walk(root / name):
             dirnames[:] = [d for d in dirnames if not d.startswith(".trash-")]

@@ -43,9 +43,16 @@ def resolve_source(path: str | Path, sel: SourceParams) -> SourceSpec:
 def setup(source_path: str | Path, run_dir: str | Path, config_file: str | None = None,
           overrides: list[str] | None = None) -> RunSetup:
     params = config_mod.resolve(sections(), config_file, overrides)
+    return setup_source(source_path, params, lambda _source: Path(run_dir))
+
+
+def setup_source(source_path: str | Path, params: dict[str, StageParams],
+                 run_dir_of: Callable[[SourceSpec], Path]) -> RunSetup:
+    """Resolve and check the log against resolved params; ``run_dir_of`` names the run directory from the
+    source (batch names it by content hash)."""
     source = resolve_source(source_path, params["source"])
     check_predictor_inputs(params["predict"], source)
-    return RunSetup(RunStore(run_dir), source, params)
+    return RunSetup(RunStore(run_dir_of(source)), source, params)
 
 
 def check_predictor_inputs(predict: StageParams, source: SourceSpec) -> None:

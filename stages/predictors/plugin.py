@@ -16,12 +16,11 @@ The module must be importable on every Dask worker (installed, or its folder on 
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 from pydantic import field_validator
 
-from pipeline.params import StageParams
+from pipeline.params import StageParams, json_values
 from stages.predictors.torch_model import import_class
 
 SECTION = "predict.plugin"
@@ -36,11 +35,7 @@ class PluginParams(StageParams):
     @field_validator("options")
     @classmethod
     def _json_able(cls, v: dict[str, Any]) -> dict[str, Any]:
-        try:
-            json.dumps(v, allow_nan=False)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"options must be plain JSON values ({e})") from e
-        return v
+        return json_values(v, "options")
 
     def load(self) -> type:
         return import_class(self.predictor, f"{SECTION}.predictor")

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import contextlib
 import importlib
-import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
@@ -47,8 +46,8 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from pydantic import field_validator
 
-from pipeline.errors import ConfigError, PredictionError
-from pipeline.params import StageParams
+from pipeline.errors import ConfigError, PredictionError, first_line
+from pipeline.params import StageParams, json_values
 from stages.predictors.base import ChunkInput, ChunkPrediction
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -72,11 +71,7 @@ class TorchParams(StageParams):
     @field_validator("init_kwargs")
     @classmethod
     def _json_able(cls, v: dict[str, Any]) -> dict[str, Any]:
-        try:
-            json.dumps(v, allow_nan=False)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"init_kwargs must be plain JSON values ({e})") from e
-        return v
+        return json_values(v, "init_kwargs")
 
     def hashed(self) -> dict[str, Any]:
         d = self.model_dump(mode="json")
@@ -86,11 +81,6 @@ class TorchParams(StageParams):
 
 
 # ---------------------------------------------------------------------------------------------------- helpers
-def first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    return f"{type(e).__name__}: {text.splitlines()[0] if text else ''}".rstrip(": ")
-
-
 def require_file(path: str, key: str, what: str) -> Path:
     """The existing local file ``path`` names, or a ConfigError telling which --set to pass."""
     if not path:

@@ -253,7 +253,8 @@ class VdpmPredictor:
     name = "vdpm"
 
     def __init__(self, params: VdpmParams, device: str = "cpu"):
-        from stages.predictors.torch_model import first_line, load_weights, read_state_dict, resolve_device
+        from pipeline.errors import first_line
+        from stages.predictors.torch_model import load_weights, read_state_dict, resolve_device
 
         self.p = params
         VDPM, self._decode_pose = _import_vdpm()
