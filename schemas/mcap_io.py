@@ -167,7 +167,4 @@ def read_metadata(reader, name: str) -> dict[str, str] | None:
 def read_provenance(path: str | Path) -> dict[str, str]:
     """The ``longdpm.provenance`` metadata record of an MCAP we wrote ({} if absent)."""
     with open(path, "rb") as fh:
-        for record in open_reader(fh).iter_metadata():
-            if record.name == topics.PROVENANCE_METADATA:
-                return dict(record.metadata)
-    return {}
+        return read_metadata(open_reader(fh), topics.PROVENANCE_METADATA) or {}

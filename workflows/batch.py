@@ -108,6 +108,10 @@ class BatchProgress:
             return
         now = time.perf_counter()
         if self.mode == "bar":
+            # counts() walks every result of the batch: redraw at most 5 times a second, not once per unit
+            if not force and now - self._last < 0.2:
+                return
+            self._last = now
             c = self.counts()
             frac = c["done"] / c["total"] if c["total"] else 0.0
             self.stream.write(f"\r[{'#' * int(30 * frac):<30}] {self.line()}   ")
