@@ -18,6 +18,7 @@ from pipeline.stage import ArtifactSpec, Stage, StageContext
 from schemas.pairs import overlap
 from schemas.tables import column, make_table, read_table, write_table
 from stages.geometry.refine import Refinement, refine_alignment
+from stages.geometry.shared_frame_match import associate_through_shared_frame
 from stages.geometry.sim3 import Sim3
 from stages.geometry.tracklet_priors import associate_seeds, seed_side
 from stages.geometry.tracklets import AssociationParams, seed_stride
@@ -34,9 +35,36 @@ def local_track_id(chunk: int, pixel: np.ndarray) -> np.ndarray:
     return (np.int64(chunk) << TRACK_ID_CHUNK_SHIFT) + np.asarray(pixel, dtype=np.int64)
 
 
+SHARED_FRAME_ONLY = ("max_seeds_b", "pixel_radius", "shared_gate_rel", "occlusion_rel", "max_motion_rel",
+                     "motion_neighbours")
+TRACKLETS_ONLY = ("gate_rel", "max_candidates", "max_traj_rel", "shared_frame_prior", "compensate", *ICP_PARAMS)
+"""Params only one association method reads (the fingerprint leaves out the other method's)."""
+
+
 class AssociateParams(AssociationParams):
     enabled: bool = True
     """false: no association, no refinement, no boundary continuity (the overlap-abstraction variant)."""
+    method: Literal["shared-frame", "tracklets"] = "shared-frame"
+    """shared-frame: a's own map of the overlap's first frame places a's tracklets on b's reference pixels, and
+    motions are compared across chunks (``stages.geometry.shared_frame_match``); tracklets: both chunks' 3D
+    tracklets compared after the shared-frame prior, with a KD-tree endpoint gate (``stages.geometry.tracklets``)."""
+    max_seeds_b: int = Field(20000, ge=1)
+    """shared-frame: most seeds on b's side (its reference frame's confident moving pixels; a keeps ``max_seeds``):
+    a dense b side gives each a tracklet its own pixel rather than the nearest grid point."""
+    pixel_radius: float = Field(1.0, gt=0)
+    """shared-frame: b seeds within this many of b's seed-grid steps of the pixel a's map places a tracklet at are
+    its candidates."""
+    shared_gate_rel: float = Field(0.025, gt=0)
+    """shared-frame: endpoint gate gamma_p, the gap inside chunk a between the tracklet at the overlap's first time
+    and a's map of the candidate pixel (ray-compressed), x depth."""
+    occlusion_rel: float = Field(0.04, ge=0)
+    """shared-frame: a tracklet farther from the camera than a's map of the candidate pixel by more than this x depth
+    is hidden at the overlap's first time (the candidate is its occluder) and is not matched to it."""
+    max_motion_rel: float = Field(0.0075, gt=0)
+    """shared-frame: trajectory-error limit, the RMS difference of the two motions over the overlap after the local
+    median difference is removed, x depth."""
+    motion_neighbours: int = Field(24, ge=1)
+    """shared-frame: candidates whose motion differences are pooled (median) for each candidate's compensation."""
     ray_noise_ratio: float = Field(3.0, ge=1)
     """kappa: predicted points err mostly along their viewing ray (depth), so tracklets are compared where a
     distance along the ray from chunk a's first camera counts 1/kappa of the same distance across it (1: plain
@@ -74,7 +102,9 @@ class AssociateParams(AssociationParams):
         if not self.enabled:
             return {"enabled": False}
         d = super().hashed()
-        return d if self.compensate else {k: v for k, v in d.items() if k not in ICP_PARAMS}
+        unused = TRACKLETS_ONLY if self.method == "shared-frame" else (
+            SHARED_FRAME_ONLY + (() if self.compensate else ICP_PARAMS))
+        return {k: v for k, v in d.items() if k not in unused}
 
 
 def _own_depth(points_ref: np.ndarray) -> np.ndarray:
@@ -84,7 +114,7 @@ def _own_depth(points_ref: np.ndarray) -> np.ndarray:
 
 class AssociateStage(Stage):
     name = "associate"
-    version = "2"
+    version = "3"
     Params = AssociateParams
     upstream = ("chunk", "predict", "register")
     unit_kind = "pair"
@@ -122,12 +152,19 @@ class AssociateStage(Stage):
         conf_a = np.stack([maps_a[(sa, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
         conf_b = np.stack([maps_b[(sb, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
         depth_a, depth_b_own = _own_depth(maps_a[(sa, sa)][0]), _own_depth(maps_b[(sb, sb)][0])
+        shared = p.method == "shared-frame"
         ia_seeds, ra, moving_a = seed_side(tr_a, conf_a, depth_a, (H, W), p, p.min_region_share)
-        ib_seeds, rb, moving_b = seed_side(tr_b_own, conf_b, depth_b_own, (H, W), p, p.min_region_share)
+        p_b = p.model_copy(update={"max_seeds": p.max_seeds_b}) if shared else p
+        ib_seeds, rb, moving_b = seed_side(tr_b_own, conf_b, depth_b_own, (H, W), p_b, p.min_region_share)
         tr_b = S_static.apply(tr_b_own.reshape(-1, 3)).reshape(tr_b_own.shape)
-        shared_in_a = maps_a[(sb, sb)][0].reshape(-1, 3) if p.shared_frame_prior else None
-        m = associate_seeds(tr_a[ia_seeds], tr_b[ib_seeds], depth_a[ia_seeds], depth_b_own[ib_seeds] * S_static.scale,
-                            ra, rb, shared_in_a, tr_b[:, 0], p, p.ray_noise_ratio)
+        shared_in_a = maps_a[(sb, sb)][0].reshape(-1, 3)
+        if shared:
+            m = associate_through_shared_frame(tr_a[ia_seeds], shared_in_a, tr_b[ib_seeds], ib_seeds, W,
+                                               seed_stride(len(moving_b), p.max_seeds_b), p, p.ray_noise_ratio)
+        else:
+            m = associate_seeds(tr_a[ia_seeds], tr_b[ib_seeds], depth_a[ia_seeds],
+                                depth_b_own[ib_seeds] * S_static.scale, ra, rb,
+                                shared_in_a if p.shared_frame_prior else None, tr_b[:, 0], p, p.ray_noise_ratio)
         pa, pb = ia_seeds[m.ia], ib_seeds[m.ib]
         self._write(ctx, a, b, ia_seeds, ib_seeds, ra, rb, pa, pb,
                     seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m)

@@ -28,11 +28,18 @@ def test_static_guard_refuses_a_refinement_that_moves_the_still_world():
 
 
 def test_fingerprint_hashes_only_what_changes_results():
-    from stages.associate import ICP_PARAMS, AssociateParams
+    from stages.associate import ICP_PARAMS, SHARED_FRAME_ONLY, TRACKLETS_ONLY, AssociateParams
 
-    assert set(ICP_PARAMS) <= set(AssociateParams.model_fields)
-    base = AssociateParams()
-    assert AssociateParams(search_rel=0.3).hashed() == base.hashed()               # ICP off: not hashed
-    assert AssociateParams(compensate=True, search_rel=0.3).hashed() != AssociateParams(compensate=True).hashed()
-    assert AssociateParams(gate_rel=0.05).hashed() != base.hashed()
+    fields = set(AssociateParams.model_fields)
+    assert set(ICP_PARAMS) | set(SHARED_FRAME_ONLY) | set(TRACKLETS_ONLY) <= fields
+    base = AssociateParams()                                                       # method shared-frame
+    assert AssociateParams(gate_rel=0.05, compensate=True).hashed() == base.hashed()  # the other method's
+    assert AssociateParams(shared_gate_rel=0.05).hashed() != base.hashed()
+    assert AssociateParams(max_dir_deg=20.0).hashed() != base.hashed()             # both methods read it
+    old = AssociateParams(method="tracklets")
+    assert AssociateParams(method="tracklets", shared_gate_rel=0.05).hashed() == old.hashed()
+    assert AssociateParams(method="tracklets", search_rel=0.3).hashed() == old.hashed()  # ICP off: not hashed
+    on = AssociateParams(method="tracklets", compensate=True)
+    assert AssociateParams(method="tracklets", compensate=True, search_rel=0.3).hashed() != on.hashed()
+    assert AssociateParams(method="tracklets", gate_rel=0.05).hashed() != old.hashed()
     assert AssociateParams(enabled=False, gate_rel=0.05).hashed() == AssociateParams(enabled=False).hashed()

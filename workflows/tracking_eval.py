@@ -11,8 +11,9 @@
 - ``continued_by_association``, ``continued_by_rule``, ``ended``: shares of the pixels crossing a junction.
 - ``assoc_precision``, ``assoc_recall``: association's matches scored against the ground truth (a match is correct
   when both seed tracklets follow the same point: same object, world distance at b's reference time within
-  ``ID_TOL_REL`` of depth, at least one seed grid stride); recall over the moving a-seeds whose partner exists among
-  the b-seeds.
+  ``ID_TOL_REL`` of depth, at least one seed grid stride); recall divides the correct matches of moving a-seeds by
+  the most such matches a one-to-one association could make (a maximum bipartite matching of the moving a-seeds
+  onto the b-seeds that see the same point): where an object shrinks in view, several a-seeds share one partner.
 """
 
 from __future__ import annotations
@@ -93,12 +94,24 @@ def same_point(g_a, pix_a: np.ndarray, g_b, pix_b: np.ndarray, tol: np.ndarray) 
     return np.linalg.norm(ka - kb, axis=1) <= tol
 
 
-def partner_exists(g_a, pix_a: np.ndarray, g_b, candidates: np.ndarray, tol: np.ndarray) -> np.ndarray:
-    """(n,) bool: some pixel among ``candidates`` of frame g_b sees pixel pix_a's point of frame g_a."""
+def one_to_one_partners(g_a, pix_a: np.ndarray, g_b, candidates: np.ndarray, tol: np.ndarray) -> int:
+    """The most pixels of ``pix_a`` (frame g_a) that can be matched one-to-one to pixels among ``candidates`` of
+    frame g_b seeing the same point (within ``tol`` (n,), metres): the most correct matches a one-to-one
+    association (eq. 4) can make, so the denominator of recall."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import maximum_bipartite_matching
+
     if len(candidates) == 0 or len(pix_a) == 0:
-        return np.zeros(len(pix_a), bool)
-    d, _ = cKDTree(_identity_keys(g_b, g_b)[candidates]).query(_identity_keys(g_a, g_b)[pix_a], k=1)
-    return d <= tol
+        return 0
+    ka, kb = _identity_keys(g_a, g_b)[pix_a], _identity_keys(g_b, g_b)[candidates]
+    near = cKDTree(kb).query_ball_point(ka, float(np.max(tol)))
+    i = np.repeat(np.arange(len(pix_a)), [len(c) for c in near])
+    j = np.fromiter((x for c in near for x in c), np.int64, count=int(i.size))
+    ok = np.linalg.norm(ka[i] - kb[j], axis=1) <= tol[i]
+    if not ok.any():
+        return 0
+    G = csr_matrix((np.ones(int(ok.sum())), (i[ok], j[ok])), shape=(len(pix_a), len(candidates)))
+    return int((maximum_bipartite_matching(G, perm_type="column") >= 0).sum())
 
 
 def footprint(g) -> np.ndarray:
@@ -179,11 +192,8 @@ def association_scores(store: RunStore, gts: GtCache, ranges: list[tuple[int, in
         close_2px += int(same_point(g_a, pa, g_b, pb, 2.0 * footprint(g_a)[pa]).sum())
         matched += len(pa)
         dyn_a = seeds_a[np.isin(g_a.object_id.reshape(-1)[seeds_a], sorted(g_a.dynamic_ids))]
-        has = partner_exists(g_a, dyn_a, g_b, seeds_b, tol_a[dyn_a])
-        with_partner += int(has.sum())
-        good = set(zip(pa[ok].tolist(), pb[ok].tolist()))
-        matched_a = {a for a, _ in good}
-        found += int(sum(1 for a in dyn_a[has].tolist() if a in matched_a))
+        with_partner += one_to_one_partners(g_a, dyn_a, g_b, seeds_b, tol_a[dyn_a])
+        found += int((ok & np.isin(pa, dyn_a)).sum())
     div = lambda a, n: a / n if n else float("nan")  # noqa: E731
     return {"assoc_precision": div(correct, matched), "assoc_precision_object": div(same_object, matched),
             "assoc_precision_2px": div(close_2px, matched),

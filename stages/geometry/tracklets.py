@@ -53,7 +53,8 @@ from scipy.spatial import cKDTree
 from pipeline.params import StageParams
 from stages.geometry.overlap_registration import confidence_gate
 
-__all__ = ["AssociationParams", "Association", "seed_stride", "seed_tracklets", "associate_tracklets"]
+__all__ = ["AssociationParams", "Association", "seed_stride", "seed_tracklets", "associate_tracklets",
+           "assign_one_to_one", "direction_cue"]
 
 VOTE_A, VOTE_B = 64, 512
 """A segment votes with ~VOTE_A of its tracklets against ~VOTE_B of b's (evenly spaced; the ICP refines)."""
@@ -328,7 +329,7 @@ def _compensation(tracks_a: np.ndarray, depth_a: np.ndarray, region_a: np.ndarra
     return offset
 
 
-def _assign(ia: np.ndarray, ib: np.ndarray, cost: np.ndarray, Na: int, Nb: int, dummy: float) -> np.ndarray:
+def assign_one_to_one(ia: np.ndarray, ib: np.ndarray, cost: np.ndarray, Na: int, Nb: int, dummy: float) -> np.ndarray:
     """Indices of the candidate edges chosen by the exact min-cost one-to-one matching in which each a tracklet may
     stay unmatched at cost ``dummy``. Solved per batch of connected components of the candidate graph (the sparse
     LAPJV solver is superlinear in its rows); single-edge components are matched directly."""
@@ -353,6 +354,19 @@ def _assign(ia: np.ndarray, ib: np.ndarray, cost: np.ndarray, Na: int, Nb: int, 
     return np.sort(np.concatenate(chosen))
 
 
+def direction_cue(ma: np.ndarray, mb: np.ndarray, depth: np.ndarray, p: AssociationParams
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(passes the direction limit (n,), angle in degrees (n,), L_dir (n,)) of overall displacements ma, mb (n, 3)
+    at ``depth`` (n,): the limit is max_dir_deg + atan(sigma / m), m the shorter displacement, sigma =
+    dir_noise_rel x depth, skipped when both are below sigma; L_dir = (1 - cos) / 2 x m^2 / (m^2 + sigma^2)."""
+    na, nb = np.linalg.norm(ma, axis=1), np.linalg.norm(mb, axis=1)
+    cos = np.clip((ma * mb).sum(axis=1) / np.maximum(na * nb, 1e-300), -1.0, 1.0)
+    ang = np.degrees(np.arccos(cos))
+    sigma, m = p.dir_noise_rel * depth, np.minimum(na, nb)
+    ok = (ang <= p.max_dir_deg + np.degrees(np.arctan2(sigma, m))) | (np.maximum(na, nb) < sigma)
+    return ok, ang, 0.5 * (1.0 - cos) * m ** 2 / np.maximum(m ** 2 + sigma ** 2, 1e-300)
+
+
 def _match(xa: np.ndarray, xb: np.ndarray, da: np.ndarray, db: np.ndarray, p: AssociationParams) -> tuple:
     """Steps 3-6 on compensated tracklets: (ia, ib, cost, traj_rel, dir_deg, n_gated, n_rejected_traj, n_dir)."""
     Na, Nb, T = len(xa), len(xb), xa.shape[1]
@@ -368,21 +382,15 @@ def _match(xa: np.ndarray, xb: np.ndarray, da: np.ndarray, db: np.ndarray, p: As
     n_traj = int((~ok).sum())
     ia, ib, dp, A, B, traj = ia[ok], ib[ok], dp[ok], A[ok], B[ok], traj[ok]
     if T > 1:
-        ma, mb = A[:, -1] - A[:, 0], B[:, -1] - B[:, 0]
-        na, nb = np.linalg.norm(ma, axis=1), np.linalg.norm(mb, axis=1)
-        cos = np.clip((ma * mb).sum(axis=1) / np.maximum(na * nb, 1e-300), -1.0, 1.0)
-        ang = np.degrees(np.arccos(cos))
-        sigma, m = p.dir_noise_rel * dp, np.minimum(na, nb)
-        ok = (ang <= p.max_dir_deg + np.degrees(np.arctan2(sigma, m))) | (np.maximum(na, nb) < sigma)
+        ok, ang, l_dir = direction_cue(A[:, -1] - A[:, 0], B[:, -1] - B[:, 0], dp, p)
         sa, sb = np.linalg.norm(np.diff(A, axis=1), axis=2), np.linalg.norm(np.diff(B, axis=1), axis=2)
-        cost = (p.w_traj * traj + p.w_vel * np.abs(sa - sb).mean(axis=1) / dp
-                + p.w_dir * 0.5 * (1.0 - cos) * m ** 2 / np.maximum(m ** 2 + sigma ** 2, 1e-300))
+        cost = p.w_traj * traj + p.w_vel * np.abs(sa - sb).mean(axis=1) / dp + p.w_dir * l_dir
     else:  # no displacement: no velocity or direction cue
         ang, ok, cost = np.zeros(ia.size), np.ones(ia.size, bool), p.w_traj * traj
     n_dir = int((~ok).sum())
     ok &= cost < p.max_cost
     ia, ib, cost, traj, ang = ia[ok], ib[ok], cost[ok], traj[ok], ang[ok]
-    k = _assign(ia, ib, cost, Na, Nb, p.max_cost) if ia.size else np.zeros(0, np.int64)
+    k = assign_one_to_one(ia, ib, cost, Na, Nb, p.max_cost) if ia.size else np.zeros(0, np.int64)
     return ia[k], ib[k], cost[k], traj[k], ang[k], n_gated, n_traj, n_dir
 
 
