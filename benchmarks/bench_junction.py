@@ -3,9 +3,8 @@
     .venv/bin/python benchmarks/bench_junction.py [--size 518] [--scene kubric] [--repeats 7] [--out DIR]
 
 Synthesises a 28-frame log (two chunks of L=16, O=4), runs the pipeline once, then times on arrays already in
-memory, on the stage's own path (``stages.geometry.tracklet_priors``): seeding both chunks, association (the
-shared-frame prior, ray compression, gates, assignment), refinement and the boundary continuity of the linked
-tracklets (medians over repeats). Also prints the associate and fuse stage wall times of a fresh run (I/O included).
+memory, on the stage's own path (``stages.associate.associate_pair``): seeding both chunks and association (gates,
+cost, assignment) together, refinement and the boundary continuity of the linked tracklets (medians over repeats). Also prints the associate and fuse stage wall times of a fresh run (I/O included).
 """
 
 from __future__ import annotations
@@ -32,10 +31,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    from stages.associate import AssociateParams, _own_depth, local_track_id
+    from stages.associate import AssociateParams, _own_depth, associate_pair, local_track_id
     from stages.geometry.continuation import TrackAssembler
     from stages.geometry.refine import refine_alignment
-    from stages.geometry.tracklet_priors import associate_seeds, seed_side
     from stages.io.pointmaps import read_cameras, read_pointmaps
     from stages.register import read_pair_sim3
     from stages.synth.writer import synthesize
@@ -63,18 +61,14 @@ def main() -> None:
     da, db = _own_depth(ma[(sa, sa)][0]), _own_depth(mb[(sb, sb)][0])
     cams = [read_cameras(run_dir / f"predict/chunk-{c:05d}/cameras.parquet")[2] for c in (0, 1)]
     cam_a, cam_b = cams[0][12:16, :3, 3], cams[1][0:4, :3, 3]
-    parts: dict[str, list[float]] = {"seed": [], "associate": [], "refine": [], "boundary": [], "total": []}
+    parts: dict[str, list[float]] = {"seed + associate": [], "refine": [], "boundary": [], "total": []}
     for _ in range(args.repeats):
         t0 = time.perf_counter()
-        ia, ra, _ = seed_side(tr_a, ca, da, (H, W), p, p.min_region_share)
-        ib, rb, _ = seed_side(tr_b_own, cb, db, (H, W), p, p.min_region_share)
-        t1 = time.perf_counter()
-        tr_b_all = S.apply(tr_b_own.reshape(-1, 3)).reshape(tr_b_own.shape)
-        tr_b = tr_b_all[ib]
-        m = associate_seeds(tr_a[ia], tr_b, da[ia], db[ib] * S.scale, ra, rb, ma[(sb, sb)][0].reshape(-1, 3),
-                            tr_b_all[:, 0], p, p.ray_noise_ratio)
+        sp = associate_pair(tr_a, tr_b_own, ca, cb, da, db, ma[(sb, sb)][0].reshape(-1, 3), S, (H, W), p)
         t2 = time.perf_counter()
-        pa, pb = ia[m.ia], ib[m.ib]
+        ia, ib, ra, m = sp.seeds_a, sp.seeds_b, sp.region_a, sp.association
+        pa, pb = sp.pixel_a, sp.pixel_b
+        tr_b = S.apply(tr_b_own[ib].reshape(-1, 3)).reshape(-1, tr_b_own.shape[1], 3)
         unit = float(np.median(da[da > 0]))
         r = refine_alignment(S, tr_a[pa], tr_b_own[pb], np.sqrt(ca[pa] * cb[pb]), ra[m.ia], cam_a, cam_b,
                              mode=p.refine, lambda_cam=p.lambda_cam, min_matches=p.refine_min_matches,
@@ -88,7 +82,7 @@ def main() -> None:
         asm.add(1, local_track_id(1, ib), pos_b, np.ones(pos_b.shape[:2]), (m.ia, m.ib))
         asm.finish()
         t4 = time.perf_counter()
-        for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
+        for k, v in zip(parts, (t2 - t0, t3 - t2, t4 - t3, t4 - t0)):
             parts[k].append(1000 * v)
     print(f"{args.size}x{args.size} {args.scene}: seeds {len(ia)} + {len(ib)}, matches {len(pa)}, "
           f"refined {r.used} ({r.reason})")

@@ -103,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gt-tum", metavar="GT.txt")
     p.add_argument("--est-tum", metavar="EST.txt")
     p.add_argument("--se3", action="store_true", help="SE(3) alignment (metric RGB-D) instead of Sim(3)")
+    p.add_argument("--no-two-view", action="store_true",
+                   help="skip the predictor's two-view EPE (it runs the run's predictor on frame pairs)")
+    p.add_argument("--device", default="cpu", help="torch device for the two-view predictions (model predictors)")
 
     p = sub.add_parser("synth", help="generate a synthetic dynamic scene with ground truth")
     p.add_argument("out", help="output .mcap")
@@ -318,7 +321,8 @@ def cmd_eval(args) -> int:
             raise LongdpmError("pass both --gt-tum GT.txt and --est-tum EST.txt")
         metrics = evaluate_tum_files(args.gt_tum, args.est_tum, "se3" if args.se3 else "sim3")
     elif args.run_dir:
-        metrics = evaluate_run(args.run_dir, "se3" if args.se3 else "sim3")
+        metrics = evaluate_run(args.run_dir, "se3" if args.se3 else "sim3", two_view=not args.no_two_view,
+                               device=args.device)
     else:
         raise LongdpmError("pass a RUN_DIR, or --gt-tum GT.txt --est-tum EST.txt")
     print(json.dumps(metrics) if args.json else format_metrics(metrics))

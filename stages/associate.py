@@ -1,14 +1,17 @@
 """associate: link the dynamic tracklets of adjacent chunks across their boundary (paper sections 3.3-3.4).
 
 Per pair (a, b): the reference-row tracks of both chunks over the overlap times, P_{s_a}(t) and P_{s_b}(t), are
-brought into chunk a's frame with register's S_a_b, seeded on a regular pixel grid among confident moving pixels,
-gated, scored and matched one-to-one (``stages.geometry.tracklets``). The matches then refine S_a_b (eq. 5-7,
+brought into chunk a's frame with register's S_a_b, seeded among confident moving pixels (a on a regular grid, b
+on every such pixel up to ``max_seeds_b``), gated, scored and matched one-to-one: through chunk a's own map of the
+overlap's first frame (``method`` shared-frame, ``stages.geometry.shared_frame_match``) or by comparing both chunks'
+3D tracklets (tracklets, ``stages.geometry.tracklets``). The matches then refine S_a_b (eq. 5-7,
 ``stages.geometry.refine``) when they are numerous and a held-out residual says they help; the decision and its
 reason go to ``refinement.parquet`` next to register's fallback record, and fuse chains that table's S_a_b.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -21,7 +24,7 @@ from stages.geometry.refine import Refinement, refine_alignment
 from stages.geometry.shared_frame_match import associate_through_shared_frame
 from stages.geometry.sim3 import Sim3
 from stages.geometry.tracklet_priors import associate_seeds, seed_side
-from stages.geometry.tracklets import AssociationParams, seed_stride
+from stages.geometry.tracklets import Association, AssociationParams, seed_stride
 from stages.register import read_pair_sim3
 
 TRACK_ID_CHUNK_SHIFT = 32
@@ -112,6 +115,49 @@ def _own_depth(points_ref: np.ndarray) -> np.ndarray:
     return points_ref.reshape(-1, 3)[:, 2].astype(np.float64)
 
 
+@dataclass(frozen=True)
+class PairAssociation:
+    seeds_a: np.ndarray
+    """(n,) pixels of a's reference frame seeded; ``region_a`` (n,) their moving regions."""
+    region_a: np.ndarray
+    seeds_b: np.ndarray
+    """(m,) pixels of b's reference frame seeded; ``region_b`` (m,) their moving regions."""
+    region_b: np.ndarray
+    moving_b: np.ndarray
+    """(k,) every moving pixel of b's reference frame."""
+    grid_stride: int
+    """a's seed-grid step (the tolerance unit of the association metrics)."""
+    association: Association
+
+    @property
+    def pixel_a(self) -> np.ndarray:
+        return self.seeds_a[self.association.ia]
+
+    @property
+    def pixel_b(self) -> np.ndarray:
+        return self.seeds_b[self.association.ib]
+
+
+def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, conf_b: np.ndarray,
+                   depth_a: np.ndarray, depth_b_own: np.ndarray, shared_in_a: np.ndarray, S_a_b: Sim3,
+                   hw: tuple[int, int], p: AssociateParams) -> PairAssociation:
+    """Seeding and association of one pair, no I/O: the reference-row tracks over the overlap, (P, T, 3) in each
+    chunk's own frame, their confidences (P, T) and own depths (P,), chunk a's map of the overlap's first frame
+    (P, 3), register's S_a_b and the image size."""
+    shared = p.method == "shared-frame"
+    ia, ra, moving_a = seed_side(tr_a, conf_a, depth_a, hw, p, p.min_region_share)
+    p_b = p.model_copy(update={"max_seeds": p.max_seeds_b}) if shared else p
+    ib, rb, moving_b = seed_side(tr_b_own, conf_b, depth_b_own, hw, p_b, p.min_region_share)
+    tr_b = S_a_b.apply(tr_b_own.reshape(-1, 3)).reshape(tr_b_own.shape)
+    if shared:
+        m = associate_through_shared_frame(tr_a[ia], shared_in_a, tr_b[ib], ib, hw[1],
+                                           seed_stride(len(moving_b), p.max_seeds_b), p, p.ray_noise_ratio)
+    else:
+        m = associate_seeds(tr_a[ia], tr_b[ib], depth_a[ia], depth_b_own[ib] * S_a_b.scale, ra, rb,
+                            shared_in_a if p.shared_frame_prior else None, tr_b[:, 0], p, p.ray_noise_ratio)
+    return PairAssociation(ia, ra, ib, rb, moving_b, seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m)
+
+
 class AssociateStage(Stage):
     name = "associate"
     version = "3"
@@ -152,22 +198,11 @@ class AssociateStage(Stage):
         conf_a = np.stack([maps_a[(sa, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
         conf_b = np.stack([maps_b[(sb, t)][1].reshape(-1) for t in times], axis=1).astype(np.float64)
         depth_a, depth_b_own = _own_depth(maps_a[(sa, sa)][0]), _own_depth(maps_b[(sb, sb)][0])
-        shared = p.method == "shared-frame"
-        ia_seeds, ra, moving_a = seed_side(tr_a, conf_a, depth_a, (H, W), p, p.min_region_share)
-        p_b = p.model_copy(update={"max_seeds": p.max_seeds_b}) if shared else p
-        ib_seeds, rb, moving_b = seed_side(tr_b_own, conf_b, depth_b_own, (H, W), p_b, p.min_region_share)
-        tr_b = S_static.apply(tr_b_own.reshape(-1, 3)).reshape(tr_b_own.shape)
-        shared_in_a = maps_a[(sb, sb)][0].reshape(-1, 3)
-        if shared:
-            m = associate_through_shared_frame(tr_a[ia_seeds], shared_in_a, tr_b[ib_seeds], ib_seeds, W,
-                                               seed_stride(len(moving_b), p.max_seeds_b), p, p.ray_noise_ratio)
-        else:
-            m = associate_seeds(tr_a[ia_seeds], tr_b[ib_seeds], depth_a[ia_seeds],
-                                depth_b_own[ib_seeds] * S_static.scale, ra, rb,
-                                shared_in_a if p.shared_frame_prior else None, tr_b[:, 0], p, p.ray_noise_ratio)
-        pa, pb = ia_seeds[m.ia], ib_seeds[m.ib]
-        self._write(ctx, a, b, ia_seeds, ib_seeds, ra, rb, pa, pb,
-                    seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m)
+        sp = associate_pair(tr_a, tr_b_own, conf_a, conf_b, depth_a, depth_b_own,
+                            maps_a[(sb, sb)][0].reshape(-1, 3), S_static, (H, W), p)
+        ia_seeds, ib_seeds, ra, m = sp.seeds_a, sp.seeds_b, sp.region_a, sp.association
+        pa, pb = sp.pixel_a, sp.pixel_b
+        self._write(ctx, a, b, ia_seeds, ib_seeds, ra, sp.region_b, pa, pb, sp.grid_stride, m)
         cams = {}
         for c in (a, b):
             frames, _, T, _ = read_cameras(ctx.input("predict", f"chunk-{c:05d}", "cameras.parquet"))
@@ -180,7 +215,7 @@ class AssociateStage(Stage):
                              min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel, margin=p.refine_margin,
                              unit=unit)
         if r.used:
-            r = self._static_guard(r, S_static, maps_a[(sb, sb)][0].reshape(-1, 3), tr_b_own[:, 0], moving_b,
+            r = self._static_guard(r, S_static, maps_a[(sb, sb)][0].reshape(-1, 3), tr_b_own[:, 0], sp.moving_b,
                                    unit, p.refine_static_tolerance)
         self._write_refinement(ctx, reg_level, reg_reason, p.refine, r)
         return {"enabled": True, "seeds_a": int(len(ia_seeds)), "seeds_b": int(len(ib_seeds)),

@@ -49,7 +49,7 @@ def oracle(tiny_logs, tmp_path_factory):
 def oracle_metrics(oracle):
     from workflows.evaluate import evaluate_run
 
-    return evaluate_run(oracle[1] / "oracle")
+    return evaluate_run(oracle[1] / "oracle", two_view=False)
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +105,7 @@ def test_round_trip_reproduces_the_run(oracle, oracle_metrics, replayed, fmt):
         for table in sorted((src / stage).rglob("*.parquet")):
             rel = table.relative_to(src)
             assert_tables_match(table, dst / rel)
-    m_src, m_dst = oracle_metrics, evaluate_run(dst)
+    m_src, m_dst = oracle_metrics, evaluate_run(dst, two_view=False)
     assert m_src.keys() == m_dst.keys()
     for key, v in m_src.items():
         if isinstance(v, float):

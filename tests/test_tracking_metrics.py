@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from stages.geometry.sim3 import Sim3
-from stages.geometry.tracking_metrics import snippet_tracking_error
+from stages.geometry.tracking_metrics import TWO_VIEW_MAPS, snippet_tracking_error, two_view_errors
 
 T, H, W = 5, 6, 8
 
@@ -63,3 +63,23 @@ def test_far_pixels_are_not_scored():
     pred[:, 0, 0] += 50.0
     e = snippet_tracking_error(pred, gt, dynamic, depth)
     assert e.n_all == T * (H * W - 1) and e.sum_all < 1e-9
+
+
+def test_two_view_planted_offset_of_one_cross_time_map_is_its_epe_and_only_p0t0_is_fitted():
+    gt_tracks, _, depth = planted_tracks()
+    gt = {"p0t0": gt_tracks[0], "p0t1": gt_tracks[3], "p1t0": gt_tracks[1] + 0.2, "p1t1": gt_tracks[4] + 0.2}
+    S = Sim3.from_quat(0.4, np.array([0.0, 0.3, 0.0, 0.95]) / np.linalg.norm([0.0, 0.3, 0.0, 0.95]),
+                       np.array([0.5, 0.0, -1.0]))
+    pred = {k: S.inverse().apply(v.reshape(-1, 3)).reshape(v.shape) for k, v in gt.items()}  # another frame
+    exact = two_view_errors(pred, gt, depth, depth)
+    assert set(exact) == set(TWO_VIEW_MAPS) and all(s < 1e-9 * n and n == H * W for s, n in exact.values())
+    off = dict(pred)
+    off["p1t0"] = S.inverse().apply((gt["p1t0"] + np.array([0.0, 0.06, 0.08])).reshape(-1, 3)).reshape(depth.shape + (3,))
+    e = two_view_errors(off, gt, depth, depth)
+    assert e["p1t0"][0] / e["p1t0"][1] == pytest.approx(0.1) and e["p0t1"][0] < 1e-9 * H * W
+    late = dict(pred)
+    late["p0t1"] = pred["p0t1"] * 1.2  # a scale error of a later map is not absorbed
+    assert two_view_errors(late, gt, depth, depth)["p0t1"][0] / (H * W) > 0.1
+    far = depth.copy()
+    far[0, 0] = 100.0
+    assert two_view_errors(pred, gt, far, depth)["p0t1"][1] == H * W - 1  # view 0's far pixel is not scored

@@ -67,6 +67,8 @@ def test_error_free_predictor_gives_exact_poses_and_tracks_and_the_crossing_floo
     assert m["tracking_epe_cross_points"] > 0 and m["tracking_epe_no_motion_dynamic"] > 10 * m["tracking_epe_cross"]
     assert m["assoc_precision"] >= 0.95 and m["assoc_recall"] >= 0.7
     assert m["continued_by_association"] > 0 and m["ended"] < 0.05
+    # the predictor alone on two frames 8 and 16 apart: all four maps exact
+    assert all(m[f"two_view_epe_m{g}_{k}"] < 1e-6 for g in (8, 16) for k in ("p0t0", "p0t1", "p1t0", "p1t1"))
 
 
 def test_shuffled_matches_at_one_junction_raise_the_crossing_error(exact_run, tmp_path, capsys):
@@ -123,3 +125,20 @@ def test_association_params_reach_the_fused_result(tiny_logs, tmp_path):
     assert len(t_off) == 0  # without association there are no tracklets to link
     ref = read_table(off / "associate" / "pair-00000" / "refinement.parquet", "refinement")
     assert column(ref, "reason")[0].startswith("associate.enabled=false")
+
+
+def test_two_view_epe_scores_the_predictor_alone_and_can_be_skipped(tiny_logs, tmp_path, capsys):
+    log = tiny_logs("kubric")
+    run_dir = tmp_path / "run"
+    run(log, run_dir)
+    m = evaluate(run_dir, capsys)
+    keys = [f"two_view_epe_m{g}_{k}" for g in (8, 16) for k in ("p0t0", "p0t1", "p1t0", "p1t1")]
+    assert all(m[k] > 1e-3 for k in keys)  # the simulated errors show
+    assert m["two_view_epe_m8"] == pytest.approx(np.mean([m[k] for k in keys[:4]]))
+    # the cross-chunk stages take no part: disabling association changes every tracking number but not these
+    run(log, run_dir, "--set", "associate.enabled=false", "--set", "register.method=base-window")
+    other = evaluate(run_dir, capsys)
+    assert all(other[k] == m[k] for k in keys) and other["ate"] != m["ate"]
+    capsys.readouterr()
+    assert main(["eval", str(run_dir), "--json", "--no-two-view"]) == 0
+    assert not any(k.startswith("two_view") for k in json.loads(capsys.readouterr().out))

@@ -147,7 +147,8 @@ def evaluate_video(run_dir: str) -> dict[str, Any] | None:
             return cached["metrics"]
     except (OSError, ValueError, KeyError):
         pass
-    metrics = {k: v for k, v in evaluate_run(run_dir, tracking=True).items() if isinstance(v, (int, float))}
+    metrics = {k: v for k, v in evaluate_run(run_dir, tracking=True, two_view=False).items()
+               if isinstance(v, (int, float))}
     write_text_atomic(cache, json.dumps({"fuse_fingerprint": fuse.fingerprint, "metrics": metrics}, indent=2))
     return metrics
 

@@ -56,7 +56,7 @@ def _one(job: dict) -> list[dict]:
         for variant in job["variants"]:
             rs = local.setup(log, run_dir, None, [*base, *VARIANTS[variant]])
             local.run(rs, Runtime(progress="off"), echo=lambda _m: None)
-            m = evaluate_run(run_dir)
+            m = evaluate_run(run_dir, two_view=False)  # the predictor's own score: the same for every variant
             records.append({"scene": job["scene"], "seed": job["seed"], "length": job["length"], "variant": variant,
                             **{k: float(m.get(k, float("nan"))) for k in METRICS},
                             "continued_by_association": float(m.get("continued_by_association", float("nan"))),

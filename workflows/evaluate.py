@@ -50,11 +50,13 @@ def boundary_jump(run_dir: str | Path) -> float:
     return float(np.mean(jumps))
 
 
-def evaluate_run(run_dir: str | Path, align: str = "sim3", tracking: bool = True) -> dict:
+def evaluate_run(run_dir: str | Path, align: str = "sim3", tracking: bool = True, two_view: bool = True,
+                 device: str = "cpu") -> dict:
     """Metrics of a run against its log's /gt/ poses; writes eval/metrics.json and eval/trajectory.png
     (eval/metrics_se3.json and eval/trajectory_se3.png for ``align="se3"``). On logs with scene ground truth
     (``longdpm synth``) and ``tracking``, the dense tracking and association metrics of
-    ``workflows.tracking_eval`` too (each snippet is Sim(3)-fitted on its first frame, whatever ``align``)."""
+    ``workflows.tracking_eval`` too (each snippet is Sim(3)-fitted on its first frame, whatever ``align``), and with
+    ``two_view`` the predictor's two-view EPE (``workflows.two_view_eval``, run on ``device``)."""
     from stages.eval.plot import plot_trajectory_topdown
     from stages.geometry.trajectory_metrics import evaluate_poses
     from stages.io.ground_truth import has_ground_truth, has_scene_ground_truth, read_gt_poses
@@ -78,6 +80,10 @@ def evaluate_run(run_dir: str | Path, align: str = "sim3", tracking: bool = True
         from workflows.tracking_eval import tracking_metrics
 
         metrics.update(tracking_metrics(run_dir, source))
+        if two_view:
+            from workflows.two_view_eval import two_view_metrics
+
+            metrics.update(two_view_metrics(run_dir, device))
     out = store.root / "eval"
     out.mkdir(parents=True, exist_ok=True)
     suffix = "" if align == "sim3" else f"_{align}"  # the default alignment keeps the plain names
@@ -108,7 +114,8 @@ def format_metrics(m: dict) -> str:
             ("  within a chunk", "tracking_epe_within"), ("  if nothing moved", "tracking_epe_no_motion"),
             ("long-range EPE", "long_range_epe"), ("id continuity", "id_continuity"),
             ("id switch rate", "id_switch_rate"), ("assoc precision", "assoc_precision"),
-            ("assoc recall", "assoc_recall"),
+            ("assoc recall", "assoc_recall"), ("two-view EPE, margin 8", "two_view_epe_m8"),
+            ("two-view EPE, margin 16", "two_view_epe_m16"),
             ("matched poses", "matched"), ("alignment scale", "scale")]
     lines = [f"{label:<26}{m[key]:.6g}" for label, key in rows if key in m]
     if "report" in m:

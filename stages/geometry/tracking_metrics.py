@@ -1,4 +1,5 @@
-"""Dense 3D tracking end-point error of one snippet (the paper's Table 3 tracking EPE; no I/O).
+"""Dense 3D tracking end-point error of one snippet (the paper's Table 3 tracking EPE), and the two-view EPE of
+Table 1 (:func:`two_view_errors`); no I/O.
 
 A snippet places every pixel of its first frame f at each of its frames t in the world frame (inside a chunk and,
 where it straddles a boundary, across it). The ground truth is the same physical point at time t in the true
@@ -71,3 +72,32 @@ def snippet_tracking_error(pred_tracks: np.ndarray, gt_tracks: np.ndarray, dynam
     dyn = valid & dynamic[None]
     return TrackingError(float(err.sum()), int(valid.sum()), float(err[dyn].sum()), int(dyn.sum()),
                          float(still.sum()), float(still[dyn].sum()))
+
+
+TWO_VIEW_MAPS = ("p0t0", "p0t1", "p1t0", "p1t1")
+"""The four point maps of a two-view prediction, P_i(t_j): each view's pixels at each view's time."""
+
+
+def two_view_errors(pred: dict[str, np.ndarray], gt: dict[str, np.ndarray], gt_depth0: np.ndarray,
+                    gt_depth1: np.ndarray) -> dict[str, tuple[float, int]]:
+    """(error sum, pixel count) per map of one two-view pair (paper Table 1, DPM / V-DPM's protocol).
+
+    :param pred: ``TWO_VIEW_MAPS`` -> (H, W, 3) predicted maps, in the prediction's frame (view 0's camera).
+    :param gt: the same keys -> (H, W, 3) ground truth in the true view-0 camera frame; NaN where unknown.
+    :param gt_depth0, gt_depth1: (H, W) true depths of view 0 and view 1 (each view's far-pixel test).
+    One Sim(3), fitted (Umeyama, every scored pixel equally) on P0(t0) alone, maps all four maps onto the
+    ground truth, as for the tracking snippets: scale and frame are removed, no cross-time map is fitted.
+    """
+    near = {}
+    for v, d in ((0, gt_depth0), (1, gt_depth1)):
+        near[v] = np.isfinite(d) & (d > 0) & (d <= FAR_DEPTH_REL * np.median(d))
+    fit = near[0] & np.isfinite(gt["p0t0"]).all(axis=-1) & np.isfinite(pred["p0t0"]).all(axis=-1)
+    if fit.sum() < 3:
+        return {k: (0.0, 0) for k in TWO_VIEW_MAPS}
+    S = umeyama_sim3(pred["p0t0"][fit].astype(np.float64), gt["p0t0"][fit].astype(np.float64))
+    out = {}
+    for k in TWO_VIEW_MAPS:
+        x = S.apply(pred[k].reshape(-1, 3).astype(np.float64)).reshape(pred[k].shape)
+        ok = near[int(k[1])] & np.isfinite(gt[k]).all(axis=-1) & np.isfinite(x).all(axis=-1)
+        out[k] = (float(np.linalg.norm(x[ok] - gt[k][ok], axis=-1).sum()), int(ok.sum()))
+    return out

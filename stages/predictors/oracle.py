@@ -199,6 +199,8 @@ class OraclePredictor:
 
         p = self.p
         gt = read_gt_frames(chunk.source_path, int(chunk.log_time_ns[0]), int(chunk.log_time_ns[-1]))
+        wanted = {int(t) for t in chunk.log_time_ns}  # the input may skip frames (two-view evaluation)
+        gt = [g for g in gt if g.log_time_ns in wanted]
         if len(gt) != len(chunk.frames):
             from pipeline.errors import InputError
 
