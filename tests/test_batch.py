@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.cli import main
+from workflows.cli import main
 from pipeline.lock import RunLock
 from pipeline.store import RunStore
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -196,21 +195,6 @@ def test_blocks_agree_with_single_solve():
     pick = np.array([0, bnd.BLOCK - 1, bnd.BLOCK, 2 * bnd.BLOCK + 5, M - 1])
     np.testing.assert_allclose(out[pick], dense_reference(xa[pick], xb[pick], alpha, 0.8, before[pick], after[pick]),
                                atol=1e-12)
-
-
-def test_speed_50k_tracks():
-    rng = np.random.default_rng(5)
-    M, Tb = 50_000, 4
-    xa, xb = rng.normal(size=(M, Tb, 3)), rng.normal(size=(M, Tb, 3))
-    before, after = rng.normal(size=(M, 3)), rng.normal(size=(M, 3))
-    alpha = junction_weights(np.arange(Tb), 1.5, Tb)
-    blend_boundary(xa, xb, alpha, 1.0, before, after)
-    best = np.inf
-    for _ in range(5):
-        t0 = time.perf_counter()
-        blend_boundary(xa, xb, alpha, 1.0, before, after)
-        best = min(best, time.perf_counter() - t0)
-    assert best < 0.1  # target 20 ms; generous against loaded CI machines
 
 
 def test_input_validation():

@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.cli import main
+from workflows.cli import main
 from pipeline.store import RunStore
 
 

@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from pipeline.cli import main
+from workflows.cli import main
 from stages.predictors.oracle import OraclePredictor
 
 

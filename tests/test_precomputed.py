@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 from mcap.reader import make_reader
 
-from pipeline.cli import main
+from workflows.cli import main
 from schemas import topics
 from schemas.pairs import required_pairs
 from stages.io.chunks import read_chunking

@@ -63,7 +63,7 @@ def test_sigkill_during_predict_leaves_nothing_complete(tiny_logs, tmp_path):
                 fh.truncate(os.path.getsize(path) // 2)   # a half-written file, then the process dies
             os.kill(os.getpid(), signal.SIGKILL)
         pm.write_prediction = write_then_die
-        from pipeline.cli import main
+        from workflows.cli import main
         main(["run", {str(log)!r}, "--out", {str(run_dir)!r}])
     """)
     env = dict(os.environ)
@@ -74,7 +74,7 @@ def test_sigkill_during_predict_leaves_nothing_complete(tiny_logs, tmp_path):
     assert store.manifest("predict", "chunk-00000") is None       # nothing that looks complete
     assert not (run_dir / "predict" / "chunk-00000").exists()
     assert list((run_dir / ".staging").iterdir())                # the half-written file is only in staging
-    from pipeline.cli import main
+    from workflows.cli import main
 
     assert main(["run", str(log), "--out", str(run_dir)]) == 0
     assert store.manifest("fuse", "video") is not None

@@ -138,7 +138,7 @@ def test_older_artifacts_are_recomputed_with_a_clear_cause_never_misread(tiny_lo
     it recomputes, and a direct read of such a file names the fix."""
     import json
 
-    from pipeline.cli import main
+    from workflows.cli import main
     from schemas import topics
     from schemas.mcap_io import McapArtifactWriter
     from stages.io.pointmaps import read_pointmaps

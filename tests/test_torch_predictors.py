@@ -178,7 +178,7 @@ def test_static_variant_rebasing_and_bad_shapes():
 
 
 def test_predictor_modules_do_not_import_torch_at_import_time():
-    code = ("import sys, stages.predict, stages.predictors.torch_model, stages.predictors.vdpm, pipeline.cli; "
+    code = ("import sys, stages.predict, stages.predictors.torch_model, stages.predictors.vdpm, workflows.cli; "
             "assert 'torch' not in sys.modules, 'torch imported'")
     r = subprocess.run([sys.executable, "-c", code], cwd=TESTS.parent, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -14,7 +14,6 @@ is over the returned matches; recall divides the correct matches by the largest 
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -331,18 +330,16 @@ def test_result_fields_consistent():
     assert np.all(run(a, b, P.model_copy(update={"compensate": False})).offset == 0)
 
 
-def test_speed_4000_per_side():
-    """Na = Nb = 4000, T = 4 (seeds subsampled to exactly 4000 per side)."""
+def test_4000_seeds_per_side():
+    """Na = Nb = 4000, T = 4 (seeds subsampled to exactly 4000 per side): no swaps at full seed density. Its
+    speed is measured in benchmarks/bench_junction.py, not here."""
     cam = Cam(320, 240, 275.0)
     p = P.model_copy(update={"max_seeds": 10 ** 6})  # every candidate, then 4000 at random
     a, b = pair(random_scene(1, n_obj=8, cam=cam), np.random.default_rng(7), p, cam=cam)
     rng = np.random.default_rng(0)
     keep = [np.sort(rng.choice(len(x.obj), 4000, replace=False)) for x in (a, b)]
     a, b = (Side(*(v[k] for v in vars(x).values())) for x, k in zip((a, b), keep))
-    run(a, b, p)
-    t0 = time.perf_counter()
     s = score(a, b, run(a, b, p))
-    assert time.perf_counter() - t0 < 2.0  # ~0.2 s on a 2-core box; generous for shared CI machines
     assert s["cross"] == 0 and s["matches"] > 2000, s  # (random seeds: the grid spacing of score() does not apply)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.cli import main
+from workflows.cli import main
 from schemas import topics
 from schemas.tables import column, read_table
 
