@@ -37,7 +37,7 @@ def main() -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    longdpm = [sys.executable, "-m", "pipeline"]
+    longdpm = [sys.executable, "-m", "workflows"]
     if args.synth:
         log = args.out / f"{args.synth}-{args.frames}-{args.size}.mcap"
         if not log.exists():

@@ -28,7 +28,7 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    longdpm = [sys.executable, "-m", "pipeline"]
+    longdpm = [sys.executable, "-m", "workflows"]
     rows = []
     for n in args.frames:
         log = out / f"{args.scene}-{n}.mcap"

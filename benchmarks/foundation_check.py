@@ -14,7 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-LONGDPM = [sys.executable, "-m", "pipeline"]
+LONGDPM = [sys.executable, "-m", "workflows"]
 
 
 def sh(*args: str) -> str:

@@ -159,7 +159,7 @@ def _outputs(store: Path) -> dict[str, str]:
 def test_two_concurrent_batches_end_with_the_artifacts_of_one(archive, tmp_path):
     logs = [archive / "a.mcap", archive / "night2" / "b.mcap"]
     shared, single = tmp_path / "shared", tmp_path / "single"
-    cmd = [sys.executable, "-m", "pipeline", "batch", *map(str, logs), "--workers", "1", "--progress", "off",
+    cmd = [sys.executable, "-m", "workflows", "batch", *map(str, logs), "--workers", "1", "--progress", "off",
            "--no-eval"]
     procs = [subprocess.Popen([*cmd, "--store", str(shared), "--summary-json", str(tmp_path / f"s{i}.json")],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]

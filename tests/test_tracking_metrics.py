@@ -31,6 +31,7 @@ def test_planted_later_offset_is_the_epe_and_the_first_frame_similarity_removes_
     e = snippet_tracking_error(pred, gt, dynamic, depth).metrics()
     assert e["tracking_epe"] == pytest.approx(0.05 * (T - 1) / T) and e["tracking_epe_points"] == T * H * W
     assert e["tracking_epe_dynamic"] == pytest.approx(0.05 * (T - 1) / T)
+    assert e["tracking_epe_dynamic_points"] == T * dynamic.sum()
     # the no-motion reference is the object's mean displacement on moving pixels, zero elsewhere
     still = snippet_tracking_error(gt.copy(), gt, dynamic, depth).metrics()
     speed = np.linalg.norm([0.1, 0.0, 0.05])

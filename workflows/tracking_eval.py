@@ -214,7 +214,7 @@ def tracking_metrics(run_dir: str | Path, source: str) -> dict[str, float]:
     out.update(total.metrics("tracking_epe"))
     for key, e in (("tracking_epe_cross", cross), ("tracking_epe_within", within)):
         m = e.metrics(key)
-        out.update({key: m[key], f"{key}_dynamic": m[f"{key}_dynamic"], f"{key}_points": m[f"{key}_points"]})
+        out.update({k: m[k] for k in (key, f"{key}_dynamic", f"{key}_points", f"{key}_dynamic_points")})
     n = hops["crossing"]
     out.update({"continued_by_association": hops[BY_ASSOCIATION] / n if n else float("nan"),
                 "continued_by_rule": hops[BY_RULE] / n if n else float("nan"),

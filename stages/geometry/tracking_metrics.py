@@ -39,12 +39,13 @@ class TrackingError:
         return TrackingError(*(a + b for a, b in zip(astuple(self), astuple(o))))
 
     def metrics(self, key: str = "tracking_epe") -> dict[str, float]:
-        """``key``, ``key_dynamic``, ``key_no_motion``, ``key_no_motion_dynamic`` and ``key_points``."""
+        """``key``, ``key_dynamic``, ``key_no_motion``, ``key_no_motion_dynamic``, ``key_points`` and
+        ``key_dynamic_points``."""
         div = lambda a, n: float(a / n) if n else float("nan")  # noqa: E731
         return {key: div(self.sum_all, self.n_all), f"{key}_dynamic": div(self.sum_dynamic, self.n_dynamic),
                 f"{key}_no_motion": div(self.sum_no_motion, self.n_all),
                 f"{key}_no_motion_dynamic": div(self.sum_no_motion_dynamic, self.n_dynamic),
-                f"{key}_points": float(self.n_all)}
+                f"{key}_points": float(self.n_all), f"{key}_dynamic_points": float(self.n_dynamic)}
 
 
 def snippet_tracking_error(pred_tracks: np.ndarray, gt_tracks: np.ndarray, dynamic: np.ndarray,
