@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import struct
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -111,6 +112,15 @@ def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> by
     return _pack(h, _shuffle(np.clip(q, 0, 65535).astype("<u2")))
 
 
+@lru_cache(maxsize=8)
+def _logq_table(delta: float) -> np.ndarray:
+    """(65536,) float32 value of every ``logq`` step: decoding is one gather, not an exp2 per pixel."""
+    with np.errstate(over="ignore"):  # steps beyond float32's range decode to inf, as they did per pixel
+        table = np.exp2((np.arange(65536, dtype=np.float64) - 32768) * delta).astype(np.float32)
+    table.flags.writeable = False
+    return table
+
+
 def read_header(data: bytes) -> tuple[dict[str, Any], int]:
     (n,) = struct.unpack_from("<I", data, 0)
     return json.loads(bytes(data[4 : 4 + n])), 4 + n
@@ -132,11 +142,10 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None,
     if codec == "qdelta":
         if reference is None:
             raise ValueError("a qdelta tensor decodes only against its reference map (P_i(i))")
-        q = _unshuffle(data, off, "<i2", shape).astype(np.float32)
-        q *= step if step is not None and header["eps"] == QDELTA_EPS else qdelta_step(reference, header["eps"])
+        step = step if step is not None and header["eps"] == QDELTA_EPS else qdelta_step(reference, header["eps"])
+        q = np.multiply(_unshuffle(data, off, "<i2", shape), step, dtype=np.float32)  # int16 -> float32 in the loop
         q += reference
         return q, header
     if codec == "logq":
-        q = _unshuffle(data, off, "<u2", shape).astype(np.float64) - 32768
-        return np.exp2(q * header["delta"]).astype(np.float32), header
+        return _logq_table(float(header["delta"]))[_unshuffle(data, off, "<u2", shape)], header
     raise ValueError(f"unknown longdpm.tensor codec {codec!r}; this file was written by a newer longdpm")
