@@ -41,9 +41,10 @@ SCHEMAS: dict[str, tuple[pa.Schema, str]] = {
                            ("cost", pa.float64()), ("traj_rel", pa.float64()), ("dir_deg", pa.float64())]),
                 "local track ids are chunk * 2^32 + pixel (row-major) of the chunk's reference frame"),
     "seeds": (pa.schema([("pair", pa.int32()), ("side", pa.int8()), ("chunk", pa.int32()), ("pixel", pa.int64()),
-                         ("region", pa.int32()), ("grid_stride", pa.int32())]),
+                         ("region", pa.int32()), ("grid_stride", pa.int32()), ("track", pa.bool_())]),
               "candidate tracklets of a pair: side 0 = chunk a, 1 = chunk b; pixel of the chunk's reference frame; "
-              "grid_stride: the seed grid's stride in pixels (at most)"),
+              "grid_stride: the seed grid's stride in pixels (at most); track: fuse keeps the seed as a track "
+              "fragment (a dense side of candidates only on its own seed grid or where matched)"),
     "refinement": (pa.schema([
         ("pair", pa.int32()), ("register_fallback_level", pa.int8()), ("register_fallback_reason", pa.string()),
         ("refine", pa.string()), ("used", pa.bool_()), ("reason", pa.string()), ("n_matches", pa.int64()),

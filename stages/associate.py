@@ -128,6 +128,10 @@ class PairAssociation:
     grid_stride: int
     """a's seed-grid step (the tolerance unit of the association metrics)."""
     association: Association
+    track_b: np.ndarray
+    """(m,) bool: b's seeds that become track fragments. A dense b side (shared-frame) is there to give each a
+    tracklet its own candidate pixel; as tracks it keeps only b's own seed grid and its matched seeds, so a chunk's
+    fragments are as dense as its grid wherever they come from."""
 
     @property
     def pixel_a(self) -> np.ndarray:
@@ -156,12 +160,21 @@ def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, c
         m = associate_seeds(tr_a[ia], tr_b, depth_a[ia], depth_b_own[ib] * S_a_b.scale, ra, rb,
                             shared_in_a if p.shared_frame_prior else None, S_a_b.apply(tr_b_own[:, 0]), p,
                             p.ray_noise_ratio)
-    return PairAssociation(ia, ra, ib, rb, moving_b, seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m)
+    track_b = np.ones(len(ib), bool)
+    if shared:
+        stride_b = seed_stride(len(moving_b), p.max_seeds_b)
+        s = seed_stride(len(ib) * stride_b ** 2, p.max_seeds)  # the grid b's own seeding (as chunk a) would use
+        if s > stride_b:
+            y, x = ib // hw[1], ib % hw[1]
+            track_b = (y % s == s // 2) & (x % s == s // 2)
+            track_b[m.ib] = True
+    return PairAssociation(ia, ra, ib, rb, moving_b, seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m,
+                           track_b)
 
 
 class AssociateStage(Stage):
     name = "associate"
-    version = "3"
+    version = "4"
     Params = AssociateParams
     upstream = ("chunk", "predict", "register")
     unit_kind = "pair"
@@ -203,7 +216,7 @@ class AssociateStage(Stage):
                             maps_a[(sb, sb)][0].reshape(-1, 3), S_static, (H, W), p)
         ia_seeds, ib_seeds, ra, m = sp.seeds_a, sp.seeds_b, sp.region_a, sp.association
         pa, pb = sp.pixel_a, sp.pixel_b
-        self._write(ctx, a, b, ia_seeds, ib_seeds, ra, sp.region_b, pa, pb, sp.grid_stride, m)
+        self._write(ctx, a, b, ia_seeds, ib_seeds, ra, sp.region_b, pa, pb, sp.grid_stride, m, sp.track_b)
         cams = {}
         for c in (a, b):
             frames, _, T, _ = read_cameras(ctx.input("predict", f"chunk-{c:05d}", "cameras.parquet"))
@@ -239,7 +252,7 @@ class AssociateStage(Stage):
                           f"{before:.4f} -> {after:.4f} (> 1 + refine_static_tolerance {tolerance})",
                           r.n_matches, r.n_regions, r.heldout_static, r.heldout_refined)
 
-    def _write(self, ctx, a, b, seeds_a, seeds_b, reg_a, reg_b, pa, pb, stride, m) -> None:
+    def _write(self, ctx, a, b, seeds_a, seeds_b, reg_a, reg_b, pa, pb, stride, m, track_b=None) -> None:
         n = len(pa)
         write_table(ctx.out / "matches.parquet", make_table("matches", {
             "pair": np.full(n, ctx.index), "track_a": local_track_id(a, pa), "track_b": local_track_id(b, pb),
@@ -251,7 +264,8 @@ class AssociateStage(Stage):
         write_table(ctx.out / "seeds.parquet", make_table("seeds", {
             "pair": np.full(na + nb, ctx.index), "side": np.r_[np.zeros(na), np.ones(nb)].astype(np.int8),
             "chunk": np.r_[np.full(na, a), np.full(nb, b)], "pixel": np.r_[seeds_a, seeds_b].astype(np.int64),
-            "region": np.r_[reg_a, reg_b].astype(np.int32), "grid_stride": np.full(na + nb, stride)}))
+            "region": np.r_[reg_a, reg_b].astype(np.int32), "grid_stride": np.full(na + nb, stride),
+            "track": np.r_[np.ones(na, bool), np.ones(nb, bool) if track_b is None else track_b]}))
 
     def _write_refinement(self, ctx, reg_level: int, reg_reason: str, mode: str, r: Refinement) -> None:
         S: Sim3 = r.S_a_b

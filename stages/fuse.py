@@ -59,7 +59,7 @@ class FuseParams(StageParams):
 
 class FuseStage(Stage):
     name = "fuse"
-    version = "4"
+    version = "5"
     Params = FuseParams
     upstream = ("chunk", "predict", "register", "associate")
     unit_kind = "video"
@@ -150,11 +150,12 @@ class FuseStage(Stage):
         for k in range(K - 1):
             sd = read_table(ctx.input("associate", f"pair-{k:05d}", "seeds.parquet"), "seeds")
             chunk, pixel = column(sd, "chunk").astype(int), column(sd, "pixel").astype(np.int64)
+            track = column(sd, "track").astype(bool)
             for c in (k, k + 1):
-                per_chunk[c].append(pixel[chunk == c])
+                per_chunk[c].append(pixel[(chunk == c) & track])
             m = read_table(ctx.input("associate", f"pair-{k:05d}", "matches.parquet"), "matches")
             matches.append((column(m, "pixel_a").astype(np.int64), column(m, "pixel_b").astype(np.int64)))
-        # A chunk's seeds are the union of its seeds in both of its pairs (sorted, for searchsorted below).
+        # A chunk's seeds are the union of its tracked seeds in both of its pairs (sorted, for searchsorted below).
         seeds = [np.unique(np.concatenate(s)) if s else np.zeros(0, np.int64) for s in per_chunk]
         links = [(np.searchsorted(seeds[k], a), np.searchsorted(seeds[k + 1], b)) for k, (a, b) in enumerate(matches)]
         try:

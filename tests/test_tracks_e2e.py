@@ -142,3 +142,32 @@ def test_two_view_epe_scores_the_predictor_alone_and_can_be_skipped(tiny_logs, t
     capsys.readouterr()
     assert main(["eval", str(run_dir), "--json", "--no-two-view"]) == 0
     assert not any(k.startswith("two_view") for k in json.loads(capsys.readouterr().out))
+
+
+def test_dense_candidates_of_the_second_chunk_become_tracks_only_on_its_grid_or_matched(exact_run, tmp_path):
+    log, _ = exact_run
+    run_dir = tmp_path / "run"
+    run(log, run_dir, *ZERO_SETS, "--set", "associate.max_seeds=40")
+    W = 64
+    tracked_per_chunk: dict[int, set] = {}
+    links = 0
+    thinned = 0
+    for pair in sorted((run_dir / "associate").glob("pair-*")):
+        sd, m = read_table(pair / "seeds.parquet", "seeds"), read_table(pair / "matches.parquet", "matches")
+        side, pix, chunk = column(sd, "side"), column(sd, "pixel"), column(sd, "chunk")
+        track = column(sd, "track").astype(bool)
+        assert track[side == 0].all()
+        b, tb = pix[side == 1], track[side == 1]
+        matched = set(column(m, "pixel_b").tolist())
+        assert matched <= set(b[tb].tolist())                      # every matched seed is a track
+        s = int(np.ceil(np.sqrt(len(b) / 40)))
+        on_grid = ((b // W) % s == s // 2) & ((b % W) % s == s // 2)
+        assert np.all(tb == (on_grid | np.isin(b, list(matched))))  # the rest are candidates only
+        thinned += int((~tb).sum())
+        links += len(matched)
+        for c, p_, t_ in zip(chunk, pix, track):
+            if t_:
+                tracked_per_chunk.setdefault(int(c), set()).add(int(p_))
+    assert thinned > 0
+    t = read_table(run_dir / "fuse" / "video" / "tracks.parquet", "tracks")
+    assert len(np.unique(column(t, "track_id"))) == sum(map(len, tracked_per_chunk.values())) - links
