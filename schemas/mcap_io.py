@@ -145,15 +145,26 @@ def message_chunk_offsets(reader) -> list[int]:
             if ci.message_index_offsets]
 
 
-def read_chunk_messages(fh, offset: int) -> list:
-    """The Message records of the chunk that starts at ``offset`` (decompressed; nothing else is read)."""
+def read_chunk(fh, offset: int):
+    """The Chunk record that starts at ``offset``, still compressed (the file read alone)."""
     from mcap.data_stream import ReadDataStream
-    from mcap.reader import breakup_chunk
-    from mcap.records import Chunk, Message
+    from mcap.records import Chunk
 
     fh.seek(offset + 1 + 8)  # opcode and record length
-    chunk = Chunk.read(ReadDataStream(fh))
+    return Chunk.read(ReadDataStream(fh))
+
+
+def chunk_messages(chunk) -> list:
+    """The Message records of a Chunk record (decompressed; needs no file, so it can run on another thread)."""
+    from mcap.reader import breakup_chunk
+    from mcap.records import Message
+
     return [r for r in breakup_chunk(chunk) if isinstance(r, Message)]
+
+
+def read_chunk_messages(fh, offset: int) -> list:
+    """The Message records of the chunk that starts at ``offset`` (decompressed; nothing else is read)."""
+    return chunk_messages(read_chunk(fh, offset))
 
 
 def read_metadata(reader, name: str) -> dict[str, str] | None:

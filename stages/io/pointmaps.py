@@ -21,7 +21,7 @@ from pipeline.errors import ArtifactError
 from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
-from schemas.mcap_io import (McapArtifactWriter, message_chunk_offsets, open_reader, read_chunk_messages,
+from schemas.mcap_io import (McapArtifactWriter, chunk_messages, message_chunk_offsets, open_reader, read_chunk,
                              read_metadata)
 from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_tensor, f16_roundtrip,
                             qdelta_step)
@@ -51,6 +51,8 @@ def preview_indices(h: int, w: int, max_points: int) -> np.ndarray:
 ENCODE_THREADS = 2
 """Maps encoded ahead on this many threads while the writer compresses earlier ones (numpy and zstd release
 the GIL): writing a 640x480 chunk's 69 maps took 1.2 s on one thread, more than the rgbd-flow prediction."""
+DECODE_THREADS = 2
+"""Maps decompressed and decoded on this many threads while the reader reads the next records."""
 
 
 def _ordered_map(pool: ThreadPoolExecutor, fn: Callable, items: Iterable, ahead: int = 4) -> Iterator:
@@ -138,22 +140,27 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
                     and (end_ns is None or lt <= end_ns))
 
         keys = [(i, t) for kind, i, t, lt, _n in index if kind == "points" and wanted(i, t, lt)]
+        sources = list(dict.fromkeys(i for i, _ in keys))
 
-        def decode(kind: str, i: int, t: int, reference=None, step=None) -> np.ndarray:
-            (msg,) = read_chunk_messages(fh, offsets[where[(kind, i, t)]])
+        def jobs(tasks, refs=None, steps=None):
+            """(compressed record, reference, step) per (source, target, kind): read here, in file order."""
+            for i, t, kind in tasks:
+                ref = refs[i] if kind == "points" and i != t else None
+                yield (read_chunk(fh, offsets[where[(kind, i, t)]]), ref, None if ref is None else steps[i])
+
+        def decode(job) -> np.ndarray:
+            record, reference, step = job
+            (msg,) = chunk_messages(record)
             return decode_tensor(msg.data, reference, step)[0]
 
-        refs: dict[int, np.ndarray] = {}
-        steps: dict[int, np.ndarray] = {}
-        out = {}
-        for i, t in keys:
-            if i not in refs:
-                refs[i] = decode("points", i, i)
-            if i != t and i not in steps:
-                steps[i] = qdelta_step(refs[i], QDELTA_EPS)
-            P = refs[i] if i == t else decode("points", i, t, refs[i], steps[i])
-            out[(i, t)] = (P, decode("confidence", i, t))
-        return out
+        # the file is read on this thread; zstd and numpy (which release the GIL) decode on DECODE_THREADS
+        with ThreadPoolExecutor(DECODE_THREADS) as pool:
+            refs = dict(zip(sources, _ordered_map(pool, decode, jobs([(i, i, "points") for i in sources]))))
+            steps = {i: qdelta_step(refs[i], QDELTA_EPS) for i in {i for i, t in keys if i != t}}
+            tasks = [(i, t, "points") for i, t in keys if i != t] + [(i, t, "confidence") for i, t in keys]
+            decoded = dict(zip(tasks, _ordered_map(pool, decode, jobs(tasks, refs, steps))))
+        return {(i, t): (refs[i] if i == t else decoded[(i, t, "points")], decoded[(i, t, "confidence")])
+                for i, t in keys}
 
 
 def read_cameras(table_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
