@@ -68,13 +68,13 @@ def main() -> None:
         t2 = time.perf_counter()
         ia, ib, ra, m = sp.seeds_a, sp.seeds_b, sp.region_a, sp.association
         pa, pb = sp.pixel_a, sp.pixel_b
-        tr_b = S.apply(tr_b_own[ib].reshape(-1, 3)).reshape(-1, tr_b_own.shape[1], 3)
         unit = float(np.median(da[da > 0]))
         r = refine_alignment(S, tr_a[pa], tr_b_own[pb], np.sqrt(ca[pa] * cb[pb]), ra[m.ia], cam_a, cam_b,
                              mode=p.refine, lambda_cam=p.lambda_cam, min_matches=p.refine_min_matches,
                              min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel,
                              margin=p.refine_margin, unit=unit)
         t3 = time.perf_counter()
+        tr_b = S.apply(tr_b_own[ib].reshape(-1, 3)).reshape(-1, tr_b_own.shape[1], 3)  # b's seeds in a's frame, for the boundary
         asm = TrackAssembler([(0, 15), (12, 27)], 4, 1.0)
         pos_a = np.repeat(tr_a[ia][:, :1], 16, axis=1)
         asm.add(0, local_track_id(0, ia), pos_a, np.ones(pos_a.shape[:2]), (np.zeros(0, int),) * 2)

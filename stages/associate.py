@@ -153,21 +153,19 @@ def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, c
     p_b = p.model_copy(update={"max_seeds": p.max_seeds_b}) if shared else p
     ib, rb, moving_b = seed_side(tr_b_own, conf_b, depth_b_own, hw, p_b, p.min_region_share)
     tr_b = S_a_b.apply(tr_b_own[ib].reshape(-1, 3)).reshape(len(ib), *tr_b_own.shape[1:])  # seeds only
-    if shared:
-        m = associate_through_shared_frame(tr_a[ia], shared_in_a, tr_b, ib, hw[1],
-                                           seed_stride(len(moving_b), p.max_seeds_b), p, p.ray_noise_ratio)
-    else:
-        m = associate_seeds(tr_a[ia], tr_b, depth_a[ia], depth_b_own[ib] * S_a_b.scale, ra, rb,
-                            shared_in_a if p.shared_frame_prior else None, S_a_b.apply(tr_b_own[:, 0]), p,
-                            p.ray_noise_ratio)
     track_b = np.ones(len(ib), bool)
     if shared:
         stride_b = seed_stride(len(moving_b), p.max_seeds_b)
+        m = associate_through_shared_frame(tr_a[ia], shared_in_a, tr_b, ib, hw[1], stride_b, p, p.ray_noise_ratio)
         s = seed_stride(len(ib) * stride_b ** 2, p.max_seeds)  # the grid b's own seeding (as chunk a) would use
         if s > stride_b:
             y, x = ib // hw[1], ib % hw[1]
             track_b = (y % s == s // 2) & (x % s == s // 2)
             track_b[m.ib] = True
+    else:
+        m = associate_seeds(tr_a[ia], tr_b, depth_a[ia], depth_b_own[ib] * S_a_b.scale, ra, rb,
+                            shared_in_a if p.shared_frame_prior else None, S_a_b.apply(tr_b_own[:, 0]), p,
+                            p.ray_noise_ratio)
     return PairAssociation(ia, ra, ib, rb, moving_b, seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m,
                            track_b)
 

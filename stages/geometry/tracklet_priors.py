@@ -75,8 +75,7 @@ def seed_side(tracks: np.ndarray, conf: np.ndarray, depth: np.ndarray, hw: tuple
         disp2 = np.where(np.isfinite(tracks[:, 0]).all(axis=1), 0.0, np.nan)
     conf_mean = conf.mean(axis=1)
     valid = np.isfinite(disp2) & np.isfinite(conf_mean) & (depth > 0)
-    disp = np.sqrt(np.where(valid, disp2, 0.0))
-    disp_rel = np.where(valid, disp / np.where(depth > 0, depth, 1.0), 0.0)
+    disp_rel = np.where(valid, np.sqrt(disp2) / np.where(depth > 0, depth, 1.0), 0.0)
     idx, region = seed_tracklets(conf_mean.reshape(H, W), disp_rel.reshape(H, W), valid.reshape(H, W), p)
     moving = disp_rel > p.min_displacement_rel
     keep = blob_area(moving.reshape(H, W))[idx] >= min_region_share * H * W

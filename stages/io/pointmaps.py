@@ -143,7 +143,7 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
         sources = list(dict.fromkeys(i for i, _ in keys))
 
         def jobs(tasks, refs=None, steps=None):
-            """(compressed record, reference, step) per (source, target, kind): read here, in file order."""
+            """(compressed record, reference, step) per (source, target, kind), read on the caller's thread."""
             for i, t, kind in tasks:
                 ref = refs[i] if kind == "points" and i != t else None
                 yield (read_chunk(fh, offsets[where[(kind, i, t)]]), ref, None if ref is None else steps[i])
