@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import cv2
 import numpy as np
 from pydantic import Field
 
@@ -21,7 +22,7 @@ from pipeline.stage import ArtifactSpec, Stage, StageContext
 from schemas.pairs import overlap
 from schemas.tables import column, make_table, read_table, write_table
 from stages.geometry.refine import Refinement, refine_alignment
-from stages.geometry.shared_frame_match import associate_through_shared_frame
+from stages.geometry.shared_frame_match import associate_through_shared_frame, place_in_shared_frame
 from stages.geometry.sim3 import Sim3
 from stages.geometry.tracklet_priors import associate_seeds, seed_side
 from stages.geometry.tracklets import Association, AssociationParams, seed_stride
@@ -39,7 +40,7 @@ def local_track_id(chunk: int, pixel: np.ndarray) -> np.ndarray:
 
 
 SHARED_FRAME_ONLY = ("max_seeds_b", "pixel_radius", "shared_gate_rel", "occlusion_rel", "max_motion_rel",
-                     "motion_neighbours")
+                     "motion_neighbours", "confirm_by_b")
 TRACKLETS_ONLY = ("gate_rel", "max_candidates", "max_traj_rel", "shared_frame_prior", "compensate", *ICP_PARAMS)
 """Params only one association method reads (the fingerprint leaves out the other method's)."""
 
@@ -68,6 +69,11 @@ class AssociateParams(AssociationParams):
     median difference is removed, x depth."""
     motion_neighbours: int = Field(24, ge=1)
     """shared-frame: candidates whose motion differences are pooled (median) for each candidate's compensation."""
+    confirm_by_b: bool = True
+    """shared-frame: a's seed tracklet that is seen at the overlap's first frame h, where b predicts no moving pixel
+    within a's seed-grid step of its pixel, is no track fragment (it stays a seed). b predicts the overlap from h,
+    a from its own reference frame a chunk earlier, so such motion rests on a's longest baselines alone: on static
+    scenes it is flow drift. A tracklet not seen at h (occluded, left the view) is kept."""
     ray_noise_ratio: float = Field(3.0, ge=1)
     """kappa: predicted points err mostly along their viewing ray (depth), so tracklets are compared where a
     distance along the ray from chunk a's first camera counts 1/kappa of the same distance across it (1: plain
@@ -128,6 +134,8 @@ class PairAssociation:
     grid_stride: int
     """a's seed-grid step (the tolerance unit of the association metrics)."""
     association: Association
+    track_a: np.ndarray
+    """(n,) bool: a's seeds that become track fragments (``confirm_by_b``)."""
     track_b: np.ndarray
     """(m,) bool: b's seeds that become track fragments. A dense b side (shared-frame) is there to give each a
     tracklet its own candidate pixel; as tracks it keeps only b's own seed grid and its matched seeds, so a chunk's
@@ -153,10 +161,16 @@ def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, c
     p_b = p.model_copy(update={"max_seeds": p.max_seeds_b}) if shared else p
     ib, rb, moving_b = seed_side(tr_b_own, conf_b, depth_b_own, hw, p_b, p.min_region_share)
     tr_b = S_a_b.apply(tr_b_own[ib].reshape(-1, 3)).reshape(len(ib), *tr_b_own.shape[1:])  # seeds only
-    track_b = np.ones(len(ib), bool)
+    track_a, track_b = np.ones(len(ia), bool), np.ones(len(ib), bool)
     if shared:
         stride_b = seed_stride(len(moving_b), p.max_seeds_b)
-        m = associate_through_shared_frame(tr_a[ia], shared_in_a, tr_b, ib, hw[1], stride_b, p, p.ray_noise_ratio)
+        q, seen = place_in_shared_frame(tr_a[ia, 0], shared_in_a, p.ray_noise_ratio, p.shared_gate_rel,
+                                        p.occlusion_rel)
+        m = associate_through_shared_frame(tr_a[ia], shared_in_a, tr_b, ib, hw[1], stride_b, p, p.ray_noise_ratio,
+                                           q=q)
+        if p.confirm_by_b and len(ia):
+            track_a = ~seen | _moving_near(moving_b, q, hw, seed_stride(len(moving_a), p.max_seeds))
+            track_a[m.ia] = True
         s = seed_stride(len(ib) * stride_b ** 2, p.max_seeds)  # the grid b's own seeding (as chunk a) would use
         if s > stride_b:
             y, x = ib // hw[1], ib % hw[1]
@@ -167,12 +181,22 @@ def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, c
                             shared_in_a if p.shared_frame_prior else None, S_a_b.apply(tr_b_own[:, 0]), p,
                             p.ray_noise_ratio)
     return PairAssociation(ia, ra, ib, rb, moving_b, seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m,
-                           track_b)
+                           track_a, track_b)
+
+
+def _moving_near(moving: np.ndarray, q: np.ndarray, hw: tuple[int, int], radius: int) -> np.ndarray:
+    """(n,) bool: a pixel of ``moving`` (flat indices of an (H, W) image) lies within ``radius`` px (a square) of each
+    pixel q (n,); False where q < 0."""
+    mask = np.zeros(hw[0] * hw[1], np.uint8)
+    mask[moving] = 1
+    k = 2 * max(int(radius), 0) + 1
+    near = cv2.dilate(mask.reshape(hw), np.ones((k, k), np.uint8)).reshape(-1)
+    return (q >= 0) & (near[np.maximum(q, 0)] > 0)
 
 
 class AssociateStage(Stage):
     name = "associate"
-    version = "4"
+    version = "5"
     Params = AssociateParams
     upstream = ("chunk", "predict", "register")
     unit_kind = "pair"
@@ -214,7 +238,7 @@ class AssociateStage(Stage):
                             maps_a[(sb, sb)][0].reshape(-1, 3), S_static, (H, W), p)
         ia_seeds, ib_seeds, ra, m = sp.seeds_a, sp.seeds_b, sp.region_a, sp.association
         pa, pb = sp.pixel_a, sp.pixel_b
-        self._write(ctx, a, b, ia_seeds, ib_seeds, ra, sp.region_b, pa, pb, sp.grid_stride, m, sp.track_b)
+        self._write(ctx, a, b, ia_seeds, ib_seeds, ra, sp.region_b, pa, pb, sp.grid_stride, m, sp.track_a, sp.track_b)
         cams = {}
         for c in (a, b):
             frames, _, T, _ = read_cameras(ctx.input("predict", f"chunk-{c:05d}", "cameras.parquet"))
@@ -250,7 +274,7 @@ class AssociateStage(Stage):
                           f"{before:.4f} -> {after:.4f} (> 1 + refine_static_tolerance {tolerance})",
                           r.n_matches, r.n_regions, r.heldout_static, r.heldout_refined)
 
-    def _write(self, ctx, a, b, seeds_a, seeds_b, reg_a, reg_b, pa, pb, stride, m, track_b=None) -> None:
+    def _write(self, ctx, a, b, seeds_a, seeds_b, reg_a, reg_b, pa, pb, stride, m, track_a=None, track_b=None) -> None:
         n = len(pa)
         write_table(ctx.out / "matches.parquet", make_table("matches", {
             "pair": np.full(n, ctx.index), "track_a": local_track_id(a, pa), "track_b": local_track_id(b, pb),
@@ -263,7 +287,8 @@ class AssociateStage(Stage):
             "pair": np.full(na + nb, ctx.index), "side": np.r_[np.zeros(na), np.ones(nb)].astype(np.int8),
             "chunk": np.r_[np.full(na, a), np.full(nb, b)], "pixel": np.r_[seeds_a, seeds_b].astype(np.int64),
             "region": np.r_[reg_a, reg_b].astype(np.int32), "grid_stride": np.full(na + nb, stride),
-            "track": np.r_[np.ones(na, bool), np.ones(nb, bool) if track_b is None else track_b]}))
+            "track": np.r_[np.ones(na, bool) if track_a is None else track_a,
+                           np.ones(nb, bool) if track_b is None else track_b]}))
 
     def _write_refinement(self, ctx, reg_level: int, reg_reason: str, mode: str, r: Refinement) -> None:
         S: Sim3 = r.S_a_b

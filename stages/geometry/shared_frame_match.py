@@ -30,17 +30,40 @@ from scipy.spatial import cKDTree
 from stages.geometry.tracklet_priors import ray_compress
 from stages.geometry.tracklets import Association, assign_one_to_one, direction_cue
 
-__all__ = ["associate_through_shared_frame"]
+__all__ = ["associate_through_shared_frame", "place_in_shared_frame"]
+
+
+def place_in_shared_frame(x_h: np.ndarray, shared_in_a: np.ndarray, kappa: float, gate_rel: float,
+                          occlusion_rel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Step 1's position alone: for a's tracklets at h, ``x_h`` (n, 3) in chunk a's frame, their nearest pixel q'
+    of a's map of h (``shared_in_a`` (P, 3), ray-compressed by ``kappa``) and whether they are seen there: the gap
+    within ``gate_rel`` x depth and not hidden behind q' by more than ``occlusion_rel``. Returns (q' (n,) int64,
+    seen (n,) bool); q' is -1 where a's map of h has no valid pixel."""
+    x = np.asarray(x_h, np.float64)
+    valid = np.flatnonzero(np.isfinite(shared_in_a).all(axis=1))
+    if len(x) == 0 or valid.size == 0:
+        return np.full(len(x), -1, np.int64), np.zeros(len(x), bool)
+    depth = np.linalg.norm(x, axis=1)
+    ref = float(np.median(depth))
+    unit = depth * (ref / np.maximum(depth, 1e-12)) ** (1.0 - 1.0 / kappa)
+    shared = np.asarray(shared_in_a, np.float64)[valid]
+    sc, zc = ray_compress(shared, ref, kappa), ray_compress(x, ref, kappa)
+    # an unbalanced tree builds in 60 % of the time and answers the same nearest neighbours
+    gap, j = cKDTree(sc, balanced_tree=False).query(zc, k=1)
+    behind = (depth - np.linalg.norm(shared[j], axis=1)) / depth
+    return valid[j].astype(np.int64), (gap <= gate_rel * unit) & (behind <= occlusion_rel)
 
 
 def associate_through_shared_frame(tr_a: np.ndarray, shared_in_a: np.ndarray, tr_b: np.ndarray, pix_b: np.ndarray,
-                                   width: int, stride_b: int, p, kappa: float) -> Association:
+                                   width: int, stride_b: int, p, kappa: float, q: np.ndarray | None = None
+                                   ) -> Association:
     """One-to-one links between a's seed tracklets and b's (module docstring).
 
     :param tr_a: (n, T, 3) a's seed tracklets over Omega (Omega[0] = h), chunk a's frame (its first camera at 0).
     :param shared_in_a: (P, 3) chunk a's map of frame h's P = H*W pixels, P^a_h(h); non-finite rows are invalid.
     :param tr_b: (m, T, 3) b's seed tracklets over Omega, already in a's frame; ``pix_b`` (m,) their pixels of h.
     :param width: W of frame h; ``stride_b``: b's seed-grid step in pixels.
+    :param q: (n,) the tracklets' pixels q' of h when known (:func:`place_in_shared_frame`), else found here.
     :param p: the AssociateParams (``pixel_radius``, ``shared_gate_rel``, ``occlusion_rel``, ``max_motion_rel``,
         ``motion_neighbours``,
         ``max_dir_deg``, ``dir_noise_rel``, ``w_traj``, ``w_vel``, ``w_dir``, ``max_cost``).
@@ -62,8 +85,8 @@ def associate_through_shared_frame(tr_a: np.ndarray, shared_in_a: np.ndarray, tr
     shared_raw = np.asarray(shared_in_a, np.float64)
     shared_c = np.full((len(shared_raw), 3), np.nan)
     shared_c[valid] = squash(shared_raw[valid])
-    # an unbalanced tree builds in 60 % of the time and answers the same nearest neighbours
-    q = valid[cKDTree(shared_c[valid], balanced_tree=False).query(za, k=1)[1]]
+    if q is None:
+        q = place_in_shared_frame(xa[:, 0], shared_in_a, kappa, p.shared_gate_rel, p.occlusion_rel)[0]
 
     # 1. candidates: b's seeds near q' in the image, scored by the within-a gap at h
     pix_b = np.asarray(pix_b, np.int64)

@@ -52,11 +52,13 @@ Per chunk of S frames (local index j = 0..S-1):
    while every step passes the forward-backward test, stays inside the image and does not jump surfaces (the
    depth at its new position within ``track_jump_rel`` of its previous point's depth in the new camera).
    P_i(t) is the depth at t at the tracked pixel (nearest sample) lifted in camera t and moved to the chunk frame
-   with T_chunk_cam[t]; P_i(i) is the depth of frame i lifted. A tracked point whose residual after the
-   ego-motion at t (as in step 5) is below ``static_snap_rel`` x depth, on a pixel not flagged dynamic, is
-   static: it keeps P_i(t) = P_i(i), so static geometry does not pick up flow and depth noise along the track.
-   Lost tracks (occluded, left the view, no depth at t) fall back to the static assumption P_i(t) = P_i(i) with
-   low confidence. Invalid depth (0, NaN, below ``min_depth_m``) is filled with the nearest valid depth of the
+   with T_chunk_cam[t]; P_i(i) is the depth of frame i lifted. A tracked point on a pixel not flagged dynamic is
+   static, and keeps P_i(t) = P_i(i) (so static geometry does not pick up flow and depth noise along the track),
+   when its residual after the ego-motion at t (as in step 5) is below ``static_snap_rel`` x depth, or when t is
+   within ``dynamic_baseline`` of i and the dynamic test measured the pixel (``static_hold_tested``). Lost tracks
+   (occluded, left the view, no depth at t) fall back to the static assumption P_i(t) = P_i(i) with low
+   confidence, and so do tracked points that are not held on pixels the dynamic test could not measure (a depth
+   edge, no usable depth: ``untested_fallback``). Invalid depth (0, NaN, below ``min_depth_m``) is filled with the nearest valid depth of the
    frame (its median when none is valid) at confidence near 1; depth beyond ``max_depth_m`` (e.g. sky in a
    rendered log) is clamped to it, same confidence.
 5. Dynamic pixels. Each source frame's pixels are tracked ``dynamic_baseline`` frames ahead (behind at the end
@@ -243,6 +245,7 @@ class RgbdFlowPredictor:
         usable = st.depth_ok & ~st.edge
         st.dynamic = np.zeros((S, H, W), bool)
         st.residual = np.zeros((S, H, W), np.float32)
+        st.testable = usable.copy()
 
         # what a track's end samples, packed for one nearest-neighbour remap per evaluation:
         # [signed depth (0: invalid, < 0: on a depth edge), normal x, y, z]
@@ -284,6 +287,13 @@ class RgbdFlowPredictor:
         held: dict[tuple[int, int], np.ndarray] = {}  # (i, t) -> (H, W) bool: P_i(t) = P_i(i) (static hold)
         own: dict[int, np.ndarray] = {}  # i -> (3, H, W) P_i(i) in the chunk frame
         b = p.dynamic_baseline
+
+        def hold(i: int, t: int, r: np.ndarray, tested_static: np.ndarray) -> np.ndarray:
+            # within its baseline the dynamic test measured the pixel: a fixed limit on a residual near it would hold
+            # such a pixel at some targets and not at others
+            within = p.static_hold_tested and abs(t - i) <= b
+            return (tested_static | (r < p.static_snap_rel)) if within else r < p.static_snap_rel
+
         for i in range(S):
             tgts = targets.get(i, set())
             # dynamic test: dynamic_baseline frames ahead (behind near the chunk end); the first step in that
@@ -304,6 +314,7 @@ class RgbdFlowPredictor:
                 if t in dyn_at:  # nearer target first; the longer baseline overrides where it is known
                     known = ok & st.depth_ok[i]
                     st.residual[i] = np.where(known, r, st.residual[i])
+                    st.testable[i] &= ~(known & edge_t)
                     st.dynamic[i] = np.where(known, (r > p.dynamic_threshold_rel) & usable[i] & ~edge_t,
                                              st.dynamic[i])
                 if t in tgts:
@@ -314,13 +325,12 @@ class RgbdFlowPredictor:
             if snap_residual:  # once the dynamic test is final: a flagged pixel is never held still
                 still = st.depth_ok[i] & ~st.dynamic[i]
                 for t, r in snap_residual.items():
-                    keep = results[(i, t)][-3] & still & (r < p.static_snap_rel)
+                    keep = results[(i, t)][-3] & still & hold(i, t, r, st.testable[i] & still)
+                    held[(i, t)] = keep
                     if scale is None:
                         own[i] = own[i] if i in own else transform_planes(T[i], st.cams[i])
                         X, ok, edge_t, err = results[(i, t)]
                         results[(i, t)] = (np.where(keep[None], own[i], X), ok, edge_t, err)
-                    else:
-                        held[(i, t)] = keep
         if scale is not None:
             points, confidence = self._log_maps(chunk, st, pairs, local, results, held, scale)
             return ChunkPrediction(T_chunk_cam=T.copy(), K=np.asarray(chunk.K, np.float64).copy(), points=points,
@@ -344,6 +354,9 @@ class RgbdFlowPredictor:
                 X, ok, edge_t, err = results[(gi, gt_)]
                 x = base - f32(p.conf_fb_scale) * err - f32(p.conf_track_scale * abs(gt_ - gi))
                 x -= np.where(edge_t | st.edge[gi], f32(p.conf_edge_penalty), f32(0.0))
+                if p.untested_fallback:  # a moved point the dynamic test never measured: as a lost track
+                    kept = held.get((gi, gt_))
+                    ok = ok & (st.testable[gi] | (False if kept is None else kept))
                 x = np.where(ok & src_ok, x, np.minimum(x, np.where(ok, f32(p.conf_lost),
                                                                     self._conf_lost(src_ok, st.dynamic[gi]))))
                 P = np.where(ok[None], X, own[gi])
@@ -401,6 +414,7 @@ class RgbdFlowPredictor:
         own: dict[int, np.ndarray] = {}
         base_w: dict[int, np.ndarray] = {}
         cap: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        untested: dict[int, np.ndarray] = {}
         points, confidence = {}, {}
         for (i, t), (gi, gt_) in zip(pairs, local):
             if gi not in own:
@@ -409,6 +423,7 @@ class RgbdFlowPredictor:
                 # the most a pixel's x may be: tracked (no cap; conf_lost without source depth), lost
                 cap[gi] = (np.where(depth_ok[gi], f32(np.inf), f32(p.conf_lost)),
                            self._conf_lost(depth_ok[gi], up.nearest(st.dynamic[gi])))
+                untested[gi] = ~up.nearest(st.testable[gi])
             if gi == gt_:
                 x = np.where(depth_ok[gi], up.nearest(base_w[gi]) - edge[gi] * pen, f32(p.conf_invalid))
                 P = own[gi].copy()
@@ -425,6 +440,8 @@ class RgbdFlowPredictor:
                 zs = remap_at(probe[gt_], f[:, 0], f[:, 1], cv2.INTER_NEAREST)
                 z, zt = np.abs(zs), nn[..., 1].ravel()[idx]
                 good = (z > 0) & (np.abs(z - zt) <= f32(p.track_jump_rel) * zt)
+                if p.untested_fallback:  # a moved point the dynamic test never measured: as a lost track
+                    good &= ~untested[gi].ravel()[idx]
                 ok.ravel()[idx] = good
                 # depth edge at the source, or at the end of a tracked, not held point (a held one is the source's)
                 on_edge = edge[gi].copy()

@@ -107,6 +107,16 @@ class RgbdFlowParams(StageParams):
     below this, relative to depth, and whose pixel is not flagged dynamic, is consistent with a static point: it
     stays at P_i(i), free of the flow and depth noise at t and of camera t's pose error. The default is the
     same value as dynamic_threshold_rel's; 0: off."""
+    static_hold_tested: bool = True
+    """Within dynamic_baseline frames of its source, a pixel that the dynamic test measured as static is held at
+    any residual: that test measured it there, and a fixed limit on a residual near it would hold the pixel at some
+    targets and not at others, a track that flickers between P_i(i) and a noisy point. false: the residual limit
+    alone at every baseline."""
+    untested_fallback: bool = True
+    """A tracked point that is not held, on a pixel the dynamic test could not measure (a depth edge at the source
+    or at the test's end, no usable source depth), is treated as lost: P_i(t) = P_i(i) at conf_lost. Its motion
+    was never checked against the ego-motion, and on a depth edge its tracked depth is a mixed or another
+    surface's. false: its tracked point."""
     seed: int = 0
     """Seed of the RANSAC subsample and hypotheses (combined with the chunk index)."""
     conf_base: float = 3.0
@@ -158,6 +168,8 @@ class RgbdFlowState:
     inliers: np.ndarray | None = None        # (S-1,) RANSAC inliers per step (0: motion not estimated)
     dynamic: np.ndarray | None = None        # (S, H, W) bool: dynamic flag per source frame
     residual: np.ndarray | None = None       # (S, H, W) float32 relative 3D residual (0 where unknown)
+    testable: np.ndarray | None = None       # (S, H, W) bool: usable, and off depth edges at the dynamic test's
+    #                                          end where its track survived
     chained: np.ndarray | None = None        # (S, 4, 4) the frame-to-frame chain before the window solve
     static_pixels: list[np.ndarray] = field(default_factory=list)  # S (m,) flat indices of the window solve's
     #                                                                 samples that passed its static test
