@@ -55,7 +55,7 @@ Per chunk of S frames (local index j = 0..S-1):
    with T_chunk_cam[t]; P_i(i) is the depth of frame i lifted. A tracked point on a pixel not flagged dynamic is
    static, and keeps P_i(t) = P_i(i) (so static geometry does not pick up flow and depth noise along the track),
    when its residual after the ego-motion at t (as in step 5) is below ``static_snap_rel`` x depth, or when t is
-   within ``dynamic_baseline`` of i and the dynamic test measured the pixel (``static_hold_tested``). Lost tracks
+   within the baseline the dynamic test measured the pixel over (``static_hold_tested``). Lost tracks
    (occluded, left the view, no depth at t) fall back to the static assumption P_i(t) = P_i(i) with low
    confidence, and so do tracked points that are not held on pixels the dynamic test could not measure (a depth
    edge, no usable depth: ``untested_fallback``). Invalid depth (0, NaN, below ``min_depth_m``) is filled with the nearest valid depth of the
@@ -246,6 +246,7 @@ class RgbdFlowPredictor:
         st.dynamic = np.zeros((S, H, W), bool)
         st.residual = np.zeros((S, H, W), np.float32)
         st.testable = usable.copy()
+        st.test_baseline = np.zeros((S, H, W), np.int16)
 
         # what a track's end samples, packed for one nearest-neighbour remap per evaluation:
         # [signed depth (0: invalid, < 0: on a depth edge), normal x, y, z]
@@ -289,10 +290,11 @@ class RgbdFlowPredictor:
         b = p.dynamic_baseline
 
         def hold(i: int, t: int, r: np.ndarray, tested_static: np.ndarray) -> np.ndarray:
-            # within its baseline the dynamic test measured the pixel: a fixed limit on a residual near it would hold
-            # such a pixel at some targets and not at others
-            within = p.static_hold_tested and abs(t - i) <= b
-            return (tested_static | (r < p.static_snap_rel)) if within else r < p.static_snap_rel
+            # within the baseline the dynamic test measured the pixel at: a fixed limit on a residual near it would
+            # hold such a pixel at some targets and not at others
+            if not p.static_hold_tested:
+                return r < p.static_snap_rel
+            return (tested_static & (abs(t - i) <= st.test_baseline[i])) | (r < p.static_snap_rel)
 
         for i in range(S):
             tgts = targets.get(i, set())
@@ -315,6 +317,7 @@ class RgbdFlowPredictor:
                     known = ok & st.depth_ok[i]
                     st.residual[i] = np.where(known, r, st.residual[i])
                     st.testable[i] &= ~(known & edge_t)
+                    st.test_baseline[i] = np.where(known, abs(t - i), st.test_baseline[i])
                     st.dynamic[i] = np.where(known, (r > p.dynamic_threshold_rel) & usable[i] & ~edge_t,
                                              st.dynamic[i])
                 if t in tgts:

@@ -108,10 +108,10 @@ class RgbdFlowParams(StageParams):
     stays at P_i(i), free of the flow and depth noise at t and of camera t's pose error. The default is the
     same value as dynamic_threshold_rel's; 0: off."""
     static_hold_tested: bool = True
-    """Within dynamic_baseline frames of its source, a pixel that the dynamic test measured as static is held at
-    any residual: that test measured it there, and a fixed limit on a residual near it would hold the pixel at some
-    targets and not at others, a track that flickers between P_i(i) and a noisy point. false: the residual limit
-    alone at every baseline."""
+    """A pixel that the dynamic test measured as static is held at any residual within the baseline it was
+    measured at (dynamic_baseline frames, or one where its longer track was lost): the test measured it there, and
+    a fixed limit on a residual near it would hold the pixel at some targets and not at others, a track that
+    flickers between P_i(i) and a noisy point. false: the residual limit alone at every baseline."""
     untested_fallback: bool = True
     """A tracked point that is not held, on a pixel the dynamic test could not measure (a depth edge at the source
     or at the test's end, no usable source depth), is treated as lost: P_i(t) = P_i(i) at conf_lost. Its motion
@@ -170,6 +170,7 @@ class RgbdFlowState:
     residual: np.ndarray | None = None       # (S, H, W) float32 relative 3D residual (0 where unknown)
     testable: np.ndarray | None = None       # (S, H, W) bool: usable, and off depth edges at the dynamic test's
     #                                          end where its track survived
+    test_baseline: np.ndarray | None = None  # (S, H, W) int16 frames the dynamic test measured the pixel over (0: not)
     chained: np.ndarray | None = None        # (S, 4, 4) the frame-to-frame chain before the window solve
     static_pixels: list[np.ndarray] = field(default_factory=list)  # S (m,) flat indices of the window solve's
     #                                                                 samples that passed its static test
