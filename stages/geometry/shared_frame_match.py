@@ -82,21 +82,21 @@ def associate_through_shared_frame(tr_a: np.ndarray, shared_in_a: np.ndarray, tr
     squash = lambda x: ray_compress(x, ref, kappa)  # noqa: E731
     unit = depth * (ref / np.maximum(depth, 1e-12)) ** (1.0 - 1.0 / kappa)  # compressed lateral scale at the depth
     za = squash(xa[:, 0])
-    shared_raw = np.asarray(shared_in_a, np.float64)
-    shared_c = np.full((len(shared_raw), 3), np.nan)
-    shared_c[valid] = squash(shared_raw[valid])
     if q is None:
         q = place_in_shared_frame(xa[:, 0], shared_in_a, kappa, p.shared_gate_rel, p.occlusion_rel)[0]
 
     # 1. candidates: b's seeds near q' in the image, scored by the within-a gap at h
     pix_b = np.asarray(pix_b, np.int64)
+    shared_b = np.asarray(shared_in_a, np.float64)[pix_b]  # a's map at b's seed pixels (non-finite: NaN gaps)
+    with np.errstate(invalid="ignore", over="ignore"):
+        shared_bc = squash(shared_b)
     near = cKDTree(np.column_stack([pix_b // width, pix_b % width]).astype(float)).query_ball_point(
         np.column_stack([q // width, q % width]).astype(float), p.pixel_radius * max(stride_b, 1))
     ia = np.repeat(np.arange(na_), [len(c) for c in near]).astype(np.int64)
     ib = np.fromiter((j for c in near for j in c), np.int64, count=int(ia.size))
-    gap = np.linalg.norm(shared_c[pix_b[ib]] - za[ia], axis=1) / unit[ia]
+    gap = np.linalg.norm(shared_bc[ib] - za[ia], axis=1) / unit[ia]
     # a point hidden at h has only its occluder near its ray, in front of it: ray compression would hide the gap
-    behind = (depth[ia] - np.linalg.norm(shared_raw[pix_b[ib]], axis=1)) / depth[ia]
+    behind = (depth[ia] - np.linalg.norm(shared_b[ib], axis=1)) / depth[ia]
     ok = np.isfinite(gap) & (gap <= p.shared_gate_rel) & (behind <= p.occlusion_rel)
     n_gated = int(ok.sum())
     ia, ib, gap = ia[ok], ib[ok], gap[ok]
