@@ -58,9 +58,9 @@ Per chunk of S frames (local index j = 0..S-1):
    within the baseline the dynamic test measured the pixel over (``static_hold_tested``). Lost tracks
    (occluded, left the view, no depth at t) fall back to the static assumption P_i(t) = P_i(i) with low
    confidence, and so do tracked points that are not held on pixels the dynamic test could not measure (a depth
-   edge, no usable depth: ``untested_fallback``). Invalid depth (0, NaN, below ``min_depth_m``) is filled with the nearest valid depth of the
-   frame (its median when none is valid) at confidence near 1; depth beyond ``max_depth_m`` (e.g. sky in a
-   rendered log) is clamped to it, same confidence.
+   edge, no usable depth: ``untested_fallback``). Invalid depth (0, NaN, below ``min_depth_m``) is filled with
+   the nearest valid depth of the frame (its median when none is valid) at confidence near 1; depth beyond
+   ``max_depth_m`` (e.g. sky in a rendered log) is clamped to it, same confidence.
 5. Dynamic pixels. Each source frame's pixels are tracked ``dynamic_baseline`` frames ahead (behind at the end
    of the chunk; one frame where the longer track is lost). The residual is the relative 3D distance between
    the tracked point and the static prediction (the source's own point seen from the target camera), with its
@@ -290,8 +290,8 @@ class RgbdFlowPredictor:
         b = p.dynamic_baseline
 
         def hold(i: int, t: int, r: np.ndarray, tested_static: np.ndarray) -> np.ndarray:
-            # within the baseline the dynamic test measured the pixel at: a fixed limit on a residual near it would
-            # hold such a pixel at some targets and not at others
+            # within the baseline the dynamic test measured the pixel over: a fixed limit on a residual near it
+            # would hold such a pixel at some targets and not at others
             if not p.static_hold_tested:
                 return r < p.static_snap_rel
             return (tested_static & (abs(t - i) <= st.test_baseline[i])) | (r < p.static_snap_rel)
