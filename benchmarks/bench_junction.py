@@ -4,7 +4,8 @@
 
 Synthesises a 28-frame log (two chunks of L=16, O=4), runs the pipeline once, then times on arrays already in
 memory, on the stage's own path (``stages.associate.associate_pair``): seeding both chunks and association (gates,
-cost, assignment) together, refinement and the boundary continuity of the linked tracklets (medians over repeats). Also prints the associate and fuse stage wall times of a fresh run (I/O included).
+cost, assignment) together, refinement and the boundary continuity of the linked tracklets (medians over repeats).
+Also prints the associate and fuse stage wall times of a fresh run (I/O included).
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ def main() -> None:
                              min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel,
                              margin=p.refine_margin, unit=unit)
         t3 = time.perf_counter()
-        tr_b = S.apply(tr_b_own[ib].reshape(-1, 3)).reshape(-1, tr_b_own.shape[1], 3)  # b's seeds in a's frame, for the boundary
+        # b's seeds in a's frame, for the boundary
+        tr_b = S.apply(tr_b_own[ib].reshape(-1, 3)).reshape(-1, tr_b_own.shape[1], 3)
         asm = TrackAssembler([(0, 15), (12, 27)], 4, 1.0)
         pos_a = np.repeat(tr_a[ia][:, :1], 16, axis=1)
         asm.add(0, local_track_id(0, ia), pos_a, np.ones(pos_a.shape[:2]), (np.zeros(0, int),) * 2)

@@ -289,12 +289,12 @@ class RgbdFlowPredictor:
         own: dict[int, np.ndarray] = {}  # i -> (3, H, W) P_i(i) in the chunk frame
         b = p.dynamic_baseline
 
-        def hold(i: int, t: int, r: np.ndarray, tested_static: np.ndarray) -> np.ndarray:
+        def hold(i: int, t: int, r: np.ndarray) -> np.ndarray:
             # within the baseline the dynamic test measured the pixel over: a fixed limit on a residual near it
-            # would hold such a pixel at some targets and not at others
+            # would hold such a pixel at some targets and not at others (the caller keeps only unflagged pixels)
             if not p.static_hold_tested:
                 return r < p.static_snap_rel
-            return (tested_static & (abs(t - i) <= st.test_baseline[i])) | (r < p.static_snap_rel)
+            return (st.testable[i] & (abs(t - i) <= st.test_baseline[i])) | (r < p.static_snap_rel)
 
         for i in range(S):
             tgts = targets.get(i, set())
@@ -328,7 +328,7 @@ class RgbdFlowPredictor:
             if snap_residual:  # once the dynamic test is final: a flagged pixel is never held still
                 still = st.depth_ok[i] & ~st.dynamic[i]
                 for t, r in snap_residual.items():
-                    keep = results[(i, t)][-3] & still & hold(i, t, r, st.testable[i] & still)
+                    keep = results[(i, t)][-3] & still & hold(i, t, r)
                     held[(i, t)] = keep
                     if scale is None:
                         own[i] = own[i] if i in own else transform_planes(T[i], st.cams[i])
@@ -426,7 +426,8 @@ class RgbdFlowPredictor:
                 # the most a pixel's x may be: tracked (no cap; conf_lost without source depth), lost
                 cap[gi] = (np.where(depth_ok[gi], f32(np.inf), f32(p.conf_lost)),
                            self._conf_lost(depth_ok[gi], up.nearest(st.dynamic[gi])))
-                untested[gi] = ~up.nearest(st.testable[gi])
+                if p.untested_fallback:
+                    untested[gi] = ~up.nearest(st.testable[gi])
             if gi == gt_:
                 x = np.where(depth_ok[gi], up.nearest(base_w[gi]) - edge[gi] * pen, f32(p.conf_invalid))
                 P = own[gi].copy()
