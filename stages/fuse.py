@@ -186,7 +186,7 @@ class VoxelMap:
 
     def __init__(self, limit: int):
         self.limit, self.voxel = limit, None
-        self._seen = np.zeros(0, np.dtype((np.void, 24)))   # occupied voxel keys (3 int64 as bytes), sorted
+        self._seen = np.zeros(0, np.int64)                   # occupied voxel keys (packed, see _pack), sorted
         self._pts: list[np.ndarray] = []                     # per chunk, gathered (not views of its arrays)
         self._rgb: list[np.ndarray] = []
 
@@ -196,20 +196,35 @@ class VoxelMap:
         P0, C0 = ref[0]
         pts0 = P0.reshape(-1, 3).astype(np.float64)
         depth = np.maximum(pts0[:, 2], 1e-9)
-        moved = np.max([np.linalg.norm(P.reshape(-1, 3) - pts0, axis=1) for P, _ in ref], axis=0)
+        moved2 = np.zeros(len(pts0))  # squared distance, a running max: no (L, N) stack
+        for P, _ in ref:
+            d = P.reshape(-1, 3) - pts0
+            np.maximum(moved2, np.einsum("ij,ij->i", d, d), out=moved2)
         conf = C0.reshape(-1)
-        ok = np.isfinite(pts0).all(axis=1) & (moved < self.STATIC_REL * depth) & (conf >= np.median(conf))
+        ok = np.isfinite(pts0).all(axis=1) & (moved2 < (self.STATIC_REL * depth) ** 2) & (conf >= np.median(conf))
         world = S_world.apply(pts0[ok])
         if self.voxel is None:
             self.voxel = 0.01 * float(np.median(S_world.scale * depth[ok])) if ok.any() else 1.0
         rgb = (frame.rgb.reshape(-1, 3)[ok] if frame is not None else np.full((int(ok.sum()), 3), 200, np.uint8))
-        keys = np.floor(world / self.voxel).astype(np.int64)
-        uniq, first = np.unique(keys, axis=0, return_index=True)
-        as_void = np.ascontiguousarray(uniq).view(self._seen.dtype).ravel()
-        new = np.flatnonzero(~np.isin(as_void, self._seen))[:self.limit - len(self._seen)]  # in key order
-        self._pts.append(world[first[new]])
+        keys = np.floor(world / self.voxel)
+        inside = (np.abs(keys) < self._HALF).all(axis=1)
+        world, rgb = world[inside], rgb[inside]
+        uniq, first = np.unique(self._pack(keys[inside].astype(np.int64)), return_index=True)
+        new = np.flatnonzero(~np.isin(uniq, self._seen, assume_unique=True))[:self.limit - len(self._seen)]
+        self._pts.append(world[first[new]])  # in key order
         self._rgb.append(rgb[first[new]])
-        self._seen = np.union1d(self._seen, as_void[new])
+        self._seen = np.union1d(self._seen, uniq[new])
+
+    _HALF = 1 << 20
+    """Voxel keys span +-2**20 voxels per axis (10**4 times the first chunk's median depth); points beyond are
+    left out of the map."""
+
+    @classmethod
+    def _pack(cls, keys: np.ndarray) -> np.ndarray:
+        """(N, 3) int64 voxel keys -> (N,) int64, ordered as the rows are lexicographically (a 1-D unique is
+        several times faster than a row-wise one)."""
+        k = keys + cls._HALF
+        return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
     def points(self) -> tuple[np.ndarray, np.ndarray]:
         if not len(self._seen):

@@ -161,3 +161,18 @@ def test_older_artifacts_are_recomputed_with_a_clear_cause_never_misread(tiny_lo
 
     assert f"predict: stale (code version 1 -> {PredictStage.version}): executed 1, cached 2" in out
     assert len(read_pointmaps(old)) > 10
+
+
+@pytest.mark.parametrize("shape, preview", [((518, 518), (259, 259)), ((480, 640), (240, 320)), ((48, 64), (48, 64))])
+def test_confidence_preview_is_area_averaged_to_at_most_its_max_side(shape, preview):
+    import cv2
+
+    from stages.io.pointmaps import confidence_image
+
+    rng = np.random.default_rng(0)
+    conf = np.exp(rng.normal(0.2, 0.3, shape)).astype(np.float32)
+    conf[: shape[0] // 2] *= 4.0  # a bright top half must stay bright after averaging
+    img = cv2.imdecode(np.frombuffer(confidence_image(conf, 7).data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert img.shape == preview
+    top, bottom = img[: preview[0] // 2 - 1].mean(), img[preview[0] // 2 + 1:].mean()
+    assert top > bottom + 60

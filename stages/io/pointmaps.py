@@ -32,11 +32,23 @@ from schemas.tables import column, make_table, pose_columns, poses_from_columns,
 from stages.predictors.base import ChunkInput, ChunkPrediction
 
 
+PREVIEW_MAX_SIDE = 320
+"""Longest side of a confidence preview: larger maps are area-averaged by an integer factor (518x518 -> 259x259,
+640x480 -> 320x240). The dense confidences stay in full; a full-size JPEG of noisy confidences was larger than
+the colour image beside it (174 against 78 kB at 518x518)."""
+
+
 def confidence_image(confidence: np.ndarray, log_time_ns: int):
-    """The Foxglove confidence preview as a JPEG ``foxglove.CompressedImage``: confidences are noisy, so a raw
-    mono8 image did not compress and was a tenth of a chunk's bytes."""
+    """The Foxglove confidence preview of an (H, W) confidence map as a JPEG ``foxglove.CompressedImage``, at most
+    ``PREVIEW_MAX_SIDE`` pixels on its longer side: confidences are noisy, so a raw mono8 image did not compress
+    and was a tenth of a chunk's bytes."""
     import cv2
 
+    H, W = confidence.shape
+    f = -(-max(H, W) // PREVIEW_MAX_SIDE)
+    if f > 1:
+        confidence = cv2.resize(np.asarray(confidence, np.float32), (-(-W // f), -(-H // f)),
+                                interpolation=cv2.INTER_AREA)
     ok, jpg = cv2.imencode(".jpg", fx.confidence_preview(confidence), [cv2.IMWRITE_JPEG_QUALITY, 90])
     return fx.compressed_image(jpg.tobytes(), "jpeg", CAMERA_FRAME, log_time_ns)
 
