@@ -52,20 +52,23 @@ def dis_flows(grey: np.ndarray, preset: str, threshold_px: float, threshold_rel:
         dis = getattr(local, "dis", None)
         if dis is None:
             dis = local.dis = cv2.DISOpticalFlow_create(DIS_PRESETS[preset])
-        F = dis.calc(grey[j], grey[j + 1], None)
-        B = dis.calc(grey[j + 1], grey[j], None)
+        return dis.calc(grey[j], grey[j + 1], None), dis.calc(grey[j + 1], grey[j], None)
+
+    def maps(F: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return (fb_map(F, B, gx, gy, threshold_px, threshold_rel),
                 fb_map(B, F, gx, gy, threshold_px, threshold_rel))
 
     if cv2.getNumThreads() <= 1:  # one thread asked for (e.g. one of several workers on a machine)
-        yield from map(pair, range(S - 1))
+        for j in range(S - 1):
+            yield maps(*pair(j))
         return
     # DIS gains little from OpenCV's threads at these sizes and releases the GIL: on one helper thread, the
-    # flows of later pairs are computed while the caller works on earlier ones
+    # flows of later pairs are computed while the caller works on earlier ones. The consistency maps are made on
+    # the caller's thread: the helper's DIS is the longer path, and the caller would otherwise wait for it.
     pool = ThreadPoolExecutor(1)  # two helpers only oversubscribe 2 cores
     try:
         for job in [pool.submit(pair, j) for j in range(S - 1)]:
-            yield job.result()
+            yield maps(*job.result())
     finally:
         pool.shutdown(cancel_futures=True)
 
