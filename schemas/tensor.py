@@ -15,6 +15,14 @@ A message is ``uint32 little-endian header length | JSON header | array bytes``.
   ``2**-10 * ||R||`` (9.8e-4 of the source pixel's distance from the chunk origin, about its depth). Static pixels move by less than a step
   between times and store zeros, which compress to almost nothing. When a step count would not fit in int16,
   the map is stored f16s instead. Decoding needs the reference: :func:`decode_tensor` takes it.
+- ``rays``: for a point map P_i(i) in the chunk frame, in camera i (``T_chunk_cam`` and ``K`` in the header):
+  each pixel's depth z as float16 and its point's offset from the pixel's ray, (x / z, y / z) minus the ray's
+  normalised coordinates, as int16 steps of ``eps`` (default 2**-10), byte-shuffled. A predictor's point lies
+  on or near its pixel's ray, so the offsets are small or zero and compress to almost nothing (a depth-sensor
+  map is exactly on its rays). Error bound per point: ``|P' - P| <= 2**-11 (2 z + |X|)`` (plus float32
+  rounding of the decoded value), X the point in camera i, z its depth: at most 3 x 2**-11 = 1.5e-3 of its
+  distance from camera i. Used when every point is finite, 2**-14 < z <= 65000 and every step fits int16, else
+  the map is stored f16s. Decoding needs nothing else.
 - ``logq``: for positive arrays (confidences): uint16 steps of ``log2(x)`` of size ``delta``, byte-shuffled.
   Relative error bound ``2**(delta / 2) - 1``: 0.27 % for the default ``delta = 2**-7``. Downstream stages use
   confidences through their ordering and relative thresholds, which this keeps.
@@ -36,6 +44,7 @@ MESSAGE_ENCODING = "longdpm.tensor"
 F16_MAX = 65000.0
 QDELTA_EPS = 2.0 ** -9
 LOGQ_DELTA = 2.0 ** -7
+RAYS_EPS = 2.0 ** -10
 
 
 def _pack(header: dict[str, Any], payload: bytes) -> bytes:
@@ -112,6 +121,56 @@ def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> by
     return _pack(h, _shuffle(np.clip(q, 0, 65535).astype("<u2")))
 
 
+def _ray_planes(K: np.ndarray, shape: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 normalised ray coordinates (K^-1 [u, v, 1])_x, _y of every pixel (u, v)."""
+    H, W = shape[:2]
+    Ki = np.linalg.inv(np.asarray(K, np.float64))
+    u, v = np.arange(W, dtype=np.float64)[None], np.arange(H, dtype=np.float64)[:, None]
+    rx = Ki[0, 0] * u + Ki[0, 1] * v + Ki[0, 2]
+    ry = Ki[1, 0] * u + Ki[1, 1] * v + Ki[1, 2]
+    return rx.astype(np.float32), ry.astype(np.float32)
+
+
+def encode_rays(array: np.ndarray, T_chunk_cam: np.ndarray, K: np.ndarray, eps: float = RAYS_EPS,
+                **meta: Any) -> bytes:
+    """``rays`` of an (H, W, 3) map seen by the camera at (4, 4) ``T_chunk_cam`` with (3, 3) intrinsics ``K``
+    (falls back to ``f16s``: behind or at the camera, non-finite, steps beyond int16)."""
+    T = np.asarray(T_chunk_cam, np.float64)
+    Kf = np.asarray(K, np.float64)
+    P = np.asarray(array, np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    X = np.einsum("ij,...j->...i", R.T, P - t)  # float64, no BLAS
+    z = X[..., 2]
+    with np.errstate(all="ignore"):
+        if not (np.isfinite(X).all() and (z > 2.0 ** -14).all() and (z <= F16_MAX).all()):
+            return encode_f16(array, **meta)
+        rx, ry = _ray_planes(Kf, list(P.shape))
+        qx = np.rint((X[..., 0] / z - rx) / eps)
+        qy = np.rint((X[..., 1] / z - ry) / eps)
+    if not (np.abs(qx).max(initial=0) <= 32767 and np.abs(qy).max(initial=0) <= 32767):
+        return encode_f16(array, **meta)
+    planes = np.stack([z.astype("<f2").view("<u2"), qx.astype("<i2").view("<u2"), qy.astype("<i2").view("<u2")])
+    h = {"dtype": "<f4", "shape": list(P.shape), "codec": "rays", "eps": eps, "T_chunk_cam": T.tolist(),
+         "K": Kf.tolist(), **meta}
+    return _pack(h, _shuffle(planes))
+
+
+def _decode_rays(data, off: int, header: dict[str, Any]) -> np.ndarray:
+    # element-wise float32 operations only (each exactly rounded, no BLAS or fused multiply-add): the decoded
+    # map, the reference of the qdelta maps, is bitwise the same on the writer's and the reader's machines
+    shape = header["shape"]
+    planes = _unshuffle(data, off, "<u2", [3, *shape[:2]])
+    z = planes[0].view("<f2").astype(np.float32)
+    eps = np.float32(header["eps"])
+    rx, ry = _ray_planes(np.asarray(header["K"]), shape)
+    X = ((rx + planes[1].view("<i2") * eps) * z, (ry + planes[2].view("<i2") * eps) * z, z)
+    T = np.asarray(header["T_chunk_cam"], np.float64).astype(np.float32)
+    out = np.empty(shape, np.float32)
+    for i in range(3):
+        out[..., i] = T[i, 0] * X[0] + T[i, 1] * X[1] + T[i, 2] * X[2] + T[i, 3]
+    return out
+
+
 @lru_cache(maxsize=8)
 def _logq_table(delta: float) -> np.ndarray:
     """(65536,) float32 value of every ``logq`` step: decoding is one gather, not an exp2 per pixel."""
@@ -146,6 +205,8 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None,
         q = np.multiply(_unshuffle(data, off, "<i2", shape), step, dtype=np.float32)  # int16 -> float32 in the loop
         q += reference
         return q, header
+    if codec == "rays":
+        return _decode_rays(data, off, header), header
     if codec == "logq":
         return _logq_table(float(header["delta"]))[_unshuffle(data, off, "<u2", shape)], header
     raise ValueError(f"unknown longdpm.tensor codec {codec!r}; this file was written by a newer longdpm")

@@ -20,6 +20,8 @@ from stages.predictors.torch_model import TorchParams
 from stages.predictors.vdpm import VdpmParams
 
 PredictorName = Literal["oracle", "rgbd-flow", "torch", "vdpm", "plugin", "precomputed"]
+ON_RAYS = frozenset({"rgbd-flow"})
+"""Predictors whose P_i(i) lie on their pixels' rays by construction (``encoding: auto`` stores them as rays)."""
 
 
 class PredictParams(StageParams):
@@ -40,9 +42,13 @@ class PredictParams(StageParams):
     """Folder of per-chunk prediction files made elsewhere (used when predictor=precomputed)."""
     preview_points: int = 4000
     """Points per frame in the Foxglove preview cloud of pointmaps.mcap."""
-    encoding: Literal["compact", "lossless"] = "compact"
+    encoding: Literal["auto", "compact", "rays", "lossless"] = "auto"
     """How dense maps are stored: compact (float16 / quantised deltas, every coordinate within 2**-10 of the
-    point's distance, confidences within 0.27 %; schemas/tensor.py) or lossless float32 (about 4x the bytes)."""
+    point's distance, confidences within 0.27 %; schemas/tensor.py), rays (as compact, but each P_i(i) as its
+    depth in camera i plus int16 offsets from the pixel rays, every point within 1.5e-3 of its distance from
+    camera i: smaller when the points lie near their rays), lossless float32 (about 4x the bytes), or auto:
+    rays for the predictors in ``ON_RAYS`` (their P_i(i) is the sensor depth lifted along the rays, which rays
+    stores in a tenth of the bytes), compact for the others."""
     track_every: int = Field(5, ge=0)
     """Every this many video frames, the frame's dense tracks P_f(t) to the chunk's end are stored (the dense
     tracking snippets start there, as in the paper's protocol); 0 stores only the reference row."""
@@ -51,10 +57,18 @@ class PredictParams(StageParams):
     def selected(self) -> StageParams:
         return getattr(self, self.predictor.replace("-", "_"))
 
+    @property
+    def resolved_encoding(self) -> str:
+        """``encoding`` with auto resolved for the selected predictor."""
+        if self.encoding != "auto":
+            return self.encoding
+        return "rays" if self.predictor in ON_RAYS else "compact"
+
     def hashed(self) -> dict[str, Any]:
         # Only the selected predictor's params change results (its hashed() may hash weights by content).
         return {"predictor": self.predictor, self.predictor: self.selected.hashed(),
-                "preview_points": self.preview_points, "track_every": self.track_every, "encoding": self.encoding}
+                "preview_points": self.preview_points, "track_every": self.track_every,
+                "encoding": self.resolved_encoding}
 
 
 _PREDICTORS: dict[str, Any] = {}
@@ -174,5 +188,5 @@ class PredictStage(Stage):
         pred = predictor.predict(chunk, pairs)
         validate_prediction(pred, chunk, pairs, p.predictor)
         write_prediction(ctx.out / "pointmaps.mcap", ctx.out / "cameras.parquet", chunk, pred, pairs,
-                         ctx.provenance(self.name), p.preview_points, lossless=p.encoding == "lossless")
+                         ctx.provenance(self.name), p.preview_points, encoding=p.resolved_encoding)
         return {"pairs": len(pairs), "frames": [s, e]}

@@ -92,3 +92,17 @@ def test_source_hash_cache_follows_content(tmp_path, monkeypatch):
     assert file_sha256(f) == h1
     f.write_bytes(b"abcd")
     assert file_sha256(f) != h1
+
+
+def test_auto_encoding_hashes_what_it_resolves_to():
+    """encoding auto is rays for rgbd-flow and compact elsewhere; the fingerprint sees the resolved value, so an
+    oracle run made with the earlier default (compact) stays fresh, and an rgbd-flow one is recomputed."""
+    from stages.predict import PredictParams
+
+    auto, compact = PredictParams(), PredictParams(encoding="compact")
+    assert auto.resolved_encoding == "compact" and auto.hashed() == compact.hashed()
+    flow = PredictParams(predictor="rgbd-flow")
+    assert flow.resolved_encoding == "rays"
+    assert flow.hashed() == PredictParams(predictor="rgbd-flow", encoding="rays").hashed()
+    assert flow.hashed() != PredictParams(predictor="rgbd-flow", encoding="compact").hashed()
+    assert PredictParams(predictor="rgbd-flow", encoding="lossless").resolved_encoding == "lossless"

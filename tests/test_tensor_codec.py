@@ -51,6 +51,67 @@ def test_qdelta_error_bound(scale, motion, seed):
     assert np.all(np.abs(y - x) <= 2.0 ** -10 * np.maximum(norm, np.abs(x)) + 1e-6 * np.abs(x) + 2.0 ** -25)
 
 
+def camera_map(seed: int, depth_scale: float, lateral_px: float, hw=(12, 17)):
+    """(points (H, W, 3) float32 in a chunk frame, T_chunk_cam, K, points in the camera): pixels' rays at random
+    depths, moved off their rays by ``lateral_px`` pixels (normal), seen by a rotated, shifted camera."""
+    rng = np.random.default_rng(seed)
+    H, W = hw
+    f = rng.uniform(20, 900)
+    K = np.array([[f, rng.uniform(-1, 1), W / 2 + rng.normal()], [0, f * rng.uniform(0.9, 1.1), H / 2], [0, 0, 1]])
+    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    rays[..., :2] += rng.normal(0, lateral_px / f, (H, W, 2))
+    z = depth_scale * np.exp(rng.normal(0, 1, (H, W)))
+    X = rays * z[..., None]
+    a = rng.normal(size=3)
+    A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    R = np.linalg.qr(np.eye(3) + A)[0]
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, rng.normal(0, 3 * depth_scale, 3)
+    return (X @ R.T + T[:3, 3]).astype(np.float32), T, K, X
+
+
+@settings(max_examples=60, deadline=None)
+@given(depth=st.sampled_from([1e-3, 0.5, 4.0, 300.0, 2e4]), lateral=st.sampled_from([0.0, 0.3, 5.0, 200.0]),
+       seed=st.integers(0, 2**31 - 1))
+def test_rays_error_bound(depth, lateral, seed):
+    from schemas.tensor import encode_rays
+
+    P, T, K, _ = camera_map(seed, depth, lateral)
+    y, header = decode_tensor(encode_rays(P, T, K, source_frame=2))
+    assert y.dtype == np.float32 and y.shape == P.shape and header["source_frame"] == 2
+    # the bound of the float32 map itself (X recomputed from it), plus float32 rounding of the decoded value
+    X = (P.astype(np.float64) - T[:3, 3]) @ T[:3, :3]
+    err = np.linalg.norm(y.astype(np.float64) - P, axis=-1)
+    slack = 2e-6 * (np.linalg.norm(P, axis=-1) + np.linalg.norm(T[:3, 3]) + np.linalg.norm(X, axis=-1))
+    if header.get("codec") == "rays":
+        assert np.all(err <= 2.0 ** -11 * (2 * X[..., 2] + np.linalg.norm(X, axis=-1)) + slack)
+    else:  # a depth outside float16's normal range: the map is stored f16s (or raw beyond float16)
+        assert X[..., 2].min() <= 2.0 ** -14 or X[..., 2].max() > 65000
+        assert np.all(np.abs(y - P) <= 2.0 ** -11 * np.abs(P) + 2.0 ** -25)  # raw: exact
+
+
+def test_rays_on_their_rays_store_only_depth_and_fall_back_behind_the_camera():
+    from schemas.tensor import encode_rays
+
+    P, T, K, X = camera_map(3, 2.0, 0.0, hw=(96, 128))
+    on_rays = encode_rays(P, T, K)
+    noisy = encode_rays(camera_map(3, 2.0, 3.0, hw=(96, 128))[0], T, K)
+    import zstandard
+
+    packed = lambda b: len(zstandard.ZstdCompressor(level=3).compress(b))  # noqa: E731
+    assert read_header(on_rays)[0]["codec"] == read_header(noisy)[0]["codec"] == "rays"
+    # zero offsets compress away: depth alone, about a third of the float16 map
+    assert packed(on_rays) < 0.5 * packed(encode_f16(P))
+    assert packed(on_rays) < packed(noisy)
+    behind = P.copy()
+    behind[5, 7] = (T[:3, :3] @ (-X[5, 7]) + T[:3, 3]).astype(np.float32)  # the point mirrored behind the camera
+    assert read_header(encode_rays(behind, T, K))[0]["codec"] == "f16s"
+    nan = P.copy()
+    nan[0, 0, 1] = np.nan
+    assert read_header(encode_rays(nan, T, K))[0].get("codec", "raw") == "raw"
+
+
 @settings(max_examples=60, deadline=None)
 @given(scale=st.sampled_from([1e-30, 1e-3, 1.0, 1.14, 40.0, 1e30]), seed=st.integers(0, 2**31 - 1))
 def test_logq_relative_error_bound_and_order(scale, seed):
@@ -176,3 +237,54 @@ def test_confidence_preview_is_area_averaged_to_at_most_its_max_side(shape, prev
     assert img.shape == preview
     top, bottom = img[: preview[0] // 2 - 1].mean(), img[preview[0] // 2 + 1:].mean()
     assert top > bottom + 60
+
+
+@pytest.mark.parametrize("encoding", ["compact", "rays"])
+def test_written_maps_read_back_within_their_codecs_bounds(tmp_path, encoding):
+    """write_prediction -> read_pointmaps: P_i(i) within its codec's bound, P_i(t) within qdelta's of the decoded
+    P_i(i) it is coded against, confidences within logq's."""
+    from mcap.reader import make_reader
+
+    from schemas import topics
+    from stages.io.pointmaps import read_pointmaps, write_prediction
+    from stages.predictors.base import ChunkInput, ChunkPrediction
+
+    S, H, W = 3, 24, 32
+    rng = np.random.default_rng(5)
+    _, T1, K, _ = camera_map(11, 3.0, 0.4, hw=(H, W))
+    Ts = np.stack([np.eye(4), T1, T1 @ T1])
+    points, conf = {}, {}
+    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+    for j in range(S):
+        # near camera j's pixel rays (0.4 px off), at random depths
+        Xj = (rays + rng.normal(0, 0.4 / K[0, 0], rays.shape) * [1, 1, 0]) * rng.uniform(1, 6, (H, W, 1))
+        Pj = (Xj @ Ts[j][:3, :3].T + Ts[j][:3, 3]).astype(np.float32)
+        points[(j, j)] = Pj
+        for t in range(S):
+            if t != j:
+                points[(j, t)] = (Pj + rng.normal(0, 0.02, Pj.shape)).astype(np.float32)
+    pairs = sorted(points)
+    for pr in pairs:
+        conf[pr] = (1 + rng.exponential(1.0, (H, W))).astype(np.float32)
+    chunk = ChunkInput(chunk=0, frames=np.arange(S), log_time_ns=np.arange(S) * 10**8,
+                       rgb=np.zeros((S, H, W, 3), np.uint8), depth_m=None, K=np.stack([K] * S), source_path="")
+    pred = ChunkPrediction(T_chunk_cam=Ts, K=np.stack([K] * S), points=points, confidence=conf)
+    write_prediction(tmp_path / "p.mcap", tmp_path / "c.parquet", chunk, pred, pairs, {"stage": "predict"},
+                     encoding=encoding)
+    got = read_pointmaps(tmp_path / "p.mcap")
+    assert sorted(got) == pairs
+    with open(tmp_path / "p.mcap", "rb") as fh:
+        codecs = {read_header(m.data)[0].get("codec")
+                  for _, _, m in make_reader(fh).iter_messages(topics=[topics.PRED_POINTS])}
+    assert codecs == {"qdelta", "rays" if encoding == "rays" else "f16s"}
+    for (i, t), (P, C) in got.items():
+        ref = got[(i, i)][0].astype(np.float64)
+        if i == t:
+            X = (points[(i, i)].astype(np.float64) - Ts[i][:3, 3]) @ Ts[i][:3, :3]
+            bound = (2.0 ** -11 * (2 * X[..., 2] + np.linalg.norm(X, axis=-1)) if encoding == "rays"
+                     else 2.0 ** -11 * np.sqrt(3) * np.linalg.norm(points[(i, i)], axis=-1)) + 1e-5
+            assert np.all(np.linalg.norm(P - points[(i, t)], axis=-1) <= bound)
+        else:
+            assert np.all(np.abs(P - points[(i, t)]) <= QDELTA_EPS / 2 * np.linalg.norm(ref, axis=-1)[..., None] + 1e-5)
+        assert np.all(np.abs(C / conf[(i, t)] - 1) <= 2 ** (2.0 ** -7 / 2) - 1 + 1e-6)

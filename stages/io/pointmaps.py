@@ -1,8 +1,10 @@
 """Read and write the predict stage's dense output (``pointmaps.mcap``) and camera table.
 
-Layout (version 2): every dense map is its own zstd MCAP chunk. P_i(i) is ``f16s``, P_i(t) for t != i is
-``qdelta`` against the decoded P_i(i), confidences are ``logq`` (``schemas/tensor.py`` states the bounds: every
-coordinate within 2**-10 of the source pixel's distance from the chunk origin, confidences within 0.27 %). A metadata record
+Layout (version 2): every dense map is its own zstd MCAP chunk. P_i(i) is ``f16s``, or ``rays`` (the default
+for ``rgbd-flow``: ``predict.encoding``), P_i(t) for t != i is ``qdelta`` against the decoded P_i(i), confidences
+are ``logq`` (``schemas/tensor.py`` states the bounds: every coordinate within 2**-10 of the source pixel's
+distance from the chunk origin, a rays point within 1.5e-3 of its distance from camera i, confidences within
+0.27 %). A metadata record
 ``longdpm.pointmap_index`` lists (kind, source, target, log time, message ordinal), so a reader that wants k
 maps decompresses those k (plus the P_i(i) references of the qdelta ones) and nothing else.
 """
@@ -23,8 +25,8 @@ from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
 from schemas.mcap_io import (McapArtifactWriter, chunk_messages, message_chunk_offsets, open_reader, read_chunk,
                              read_metadata)
-from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_tensor, f16_roundtrip,
-                            qdelta_step)
+from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_rays, encode_tensor,
+                            f16_roundtrip, qdelta_step)
 
 INDEX_METADATA = "longdpm.pointmap_index"
 LAYOUT_VERSION = "2"
@@ -78,18 +80,33 @@ def _ordered_map(pool: ThreadPoolExecutor, fn: Callable, items: Iterable, ahead:
         yield pending.popleft().result()
 
 
+ENCODINGS = ("compact", "rays", "lossless")
+"""How ``write_prediction`` stores the maps: P_i(i) as ``f16s`` (compact) or ``rays`` (rays), the other P_i(t)
+as ``qdelta`` against it and confidences as ``logq``; or everything as float32 ``raw`` (lossless)."""
+
+
 def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: ChunkPrediction,
                      pairs: list[tuple[int, int]], provenance: dict, preview_points: int = 4000,
-                     lossless: bool = False) -> None:
-    """Dense P_i(t) / C_i(t) for ``pairs`` plus Foxglove previews of every frame at its own time (``lossless``:
-    float32 ``raw`` maps instead of the compact codecs, same layout)."""
+                     encoding: str = "compact") -> None:
+    """Dense P_i(t) / C_i(t) for ``pairs`` plus Foxglove previews of every frame at its own time, stored as
+    ``encoding`` says (:data:`ENCODINGS`; the same layout for each)."""
+    if encoding not in ENCODINGS:
+        raise ValueError(f"unknown point-map encoding {encoding!r}; use one of {', '.join(ENCODINGS)}")
+    lossless = encoding == "lossless"
     pos = {int(f): j for j, f in enumerate(chunk.frames)}
     H, W = chunk.shape_hw
     frame_id = chunk_frame(chunk.chunk)
     idx = preview_indices(H, W, preview_points)
     index: list[list] = []       # [kind, source, target, log_time_ns, message ordinal]
+    own: dict[int, bytes] = {}   # i -> the P_i(i) payload (rays: encoded once, also for its reference)
+    if encoding == "rays":
+        for i in dict.fromkeys(i for i, t in pairs if i == t):
+            own[i] = encode_rays(pred.points[(i, i)], pred.T_chunk_cam[pos[i]], pred.K[pos[i]],
+                                 source_frame=i, target_frame=i)
     # Each P_i(t) is coded against P_i(i) as the reader will decode it.
-    refs = {} if lossless else {i: f16_roundtrip(pred.points[(i, i)]) for i, t in pairs if i == t}
+    refs = ({} if lossless else
+            {i: decode_tensor(own[i])[0] if i in own else f16_roundtrip(pred.points[(i, i)])
+             for i, t in pairs if i == t})
     steps = {i: qdelta_step(r, QDELTA_EPS) for i, r in refs.items()}
 
     def encode(pair: tuple[int, int]) -> tuple[bytes, bytes, object]:
@@ -100,8 +117,11 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
         preview = confidence_image(C, int(chunk.log_time_ns[pos[t]])) if i == t else None
         if lossless:
             return encode_tensor(P.astype(np.float32), **meta), encode_tensor(C.astype(np.float32), **meta), preview
-        return (encode_f16(P, **meta) if i == t else encode_qdelta(P, refs[i], step=steps[i], **meta),
-                encode_logq(C, **meta), preview)
+        if i == t:
+            points = own[i] if i in own else encode_f16(P, **meta)
+        else:
+            points = encode_qdelta(P, refs[i], step=steps[i], **meta)
+        return points, encode_logq(C, **meta), preview
 
     with McapArtifactWriter(path, provenance=provenance, chunk_per_message=True) as w, \
             ThreadPoolExecutor(ENCODE_THREADS) as pool:
