@@ -137,20 +137,22 @@ def encode_rays(array: np.ndarray, T_chunk_cam: np.ndarray, K: np.ndarray, eps: 
     (falls back to ``f16s``: behind or at the camera, non-finite, steps beyond int16)."""
     T = np.asarray(T_chunk_cam, np.float64)
     Kf = np.asarray(K, np.float64)
-    P = np.asarray(array, np.float64)
-    R, t = T[:3, :3], T[:3, 3]
-    X = np.einsum("ij,...j->...i", R.T, P - t)  # float64, no BLAS
-    z = X[..., 2]
+    shape = list(np.shape(array))
+    # camera coordinates X = R^T (P - t), plane by plane in float64 (no BLAS, no (H, W, 3) temporaries)
+    d = [np.asarray(array[..., k], np.float64) - T[k, 3] for k in range(3)]
+    x, y, z = (T[0, c] * d[0] + T[1, c] * d[1] + T[2, c] * d[2] for c in range(3))
     with np.errstate(all="ignore"):
-        if not (np.isfinite(X).all() and (z > 2.0 ** -14).all() and (z <= F16_MAX).all()):
+        if not (np.isfinite(x).all() and np.isfinite(y).all() and (z > 2.0 ** -14).all()
+                and (z <= F16_MAX).all()):
             return encode_f16(array, **meta)
-        rx, ry = _ray_planes(Kf, list(P.shape))
-        qx = np.rint((X[..., 0] / z - rx) / eps)
-        qy = np.rint((X[..., 1] / z - ry) / eps)
+        rx, ry = _ray_planes(Kf, shape)
+        inv = 1.0 / (eps * z)
+        qx = np.rint(x * inv - rx / eps)
+        qy = np.rint(y * inv - ry / eps)
     if not (np.abs(qx).max(initial=0) <= 32767 and np.abs(qy).max(initial=0) <= 32767):
         return encode_f16(array, **meta)
     planes = np.stack([z.astype("<f2").view("<u2"), qx.astype("<i2").view("<u2"), qy.astype("<i2").view("<u2")])
-    h = {"dtype": "<f4", "shape": list(P.shape), "codec": "rays", "eps": eps, "T_chunk_cam": T.tolist(),
+    h = {"dtype": "<f4", "shape": shape, "codec": "rays", "eps": eps, "T_chunk_cam": T.tolist(),
          "K": Kf.tolist(), **meta}
     return _pack(h, _shuffle(planes))
 

@@ -99,15 +99,16 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
     idx = preview_indices(H, W, preview_points)
     index: list[list] = []       # [kind, source, target, log_time_ns, message ordinal]
     own: dict[int, bytes] = {}   # i -> the P_i(i) payload (rays: encoded once, also for its reference)
-    if encoding == "rays":
-        for i in dict.fromkeys(i for i, t in pairs if i == t):
-            own[i] = encode_rays(pred.points[(i, i)], pred.T_chunk_cam[pos[i]], pred.K[pos[i]],
-                                 source_frame=i, target_frame=i)
-    # Each P_i(t) is coded against P_i(i) as the reader will decode it.
-    refs = ({} if lossless else
-            {i: decode_tensor(own[i])[0] if i in own else f16_roundtrip(pred.points[(i, i)])
-             for i, t in pairs if i == t})
-    steps = {i: qdelta_step(r, QDELTA_EPS) for i, r in refs.items()}
+    refs: dict[int, np.ndarray] = {}
+    sources = list(dict.fromkeys(i for i, t in pairs if i == t))
+
+    def reference(i: int) -> np.ndarray:
+        """P_i(i) as the reader will decode it: each P_i(t) is coded against that."""
+        if encoding != "rays":
+            return f16_roundtrip(pred.points[(i, i)])
+        own[i] = encode_rays(pred.points[(i, i)], pred.T_chunk_cam[pos[i]], pred.K[pos[i]],
+                             source_frame=i, target_frame=i)
+        return decode_tensor(own[i])[0]
 
     def encode(pair: tuple[int, int]) -> tuple[bytes, bytes, object]:
         """(points payload, confidence payload, the confidence preview of a P_i(i) or None)."""
@@ -125,6 +126,9 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
 
     with McapArtifactWriter(path, provenance=provenance, chunk_per_message=True) as w, \
             ThreadPoolExecutor(ENCODE_THREADS) as pool:
+        if not lossless:
+            refs.update(zip(sources, pool.map(reference, sources)))
+        steps = {i: qdelta_step(r, QDELTA_EPS) for i, r in refs.items()}
         for (i, t), (payload, conf, preview) in zip(pairs, _ordered_map(pool, encode, pairs)):
             lt = int(chunk.log_time_ns[pos[t]])
             index.append(["points", i, t, lt, w.tensor_payload(topics.PRED_POINTS, payload, lt)])
