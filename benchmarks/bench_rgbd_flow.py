@@ -3,8 +3,8 @@
 The chunk is frames 0..15 with the pairs the predict stage requests for a first chunk followed by an overlapping
 one, ``required_pairs((0, 15), None, (12, 27), track_every)``: every (i, i), the reference row (0, t), the 4 x 4
 overlap block and, with the stage's default ``--track-every 5``, the dense-tracking rows (69 maps; 43 with
-``--track-every 0``). ``--write`` also times writing the chunk's artifacts as the predict stage does (compact
-encoding into ``pointmaps.mcap`` plus the camera table): the stage's work per chunk but reading the frames. Prints the median wall time of ``--runs`` runs (after one warm-up) as frames per second, the
+``--track-every 0``). ``--write`` also times writing the chunk's artifacts as the predict stage does (rgbd-flow's
+encoding, ``rays``, into ``pointmaps.mcap`` plus the camera table): the stage's work per chunk but reading the frames. Prints the median wall time of ``--runs`` runs (after one warm-up) as frames per second, the
 CPU time, the machine's load average (other processes on a 2-core machine slow every number down), and the
 accuracy of the chunk's camera poses against ground truth.
 
@@ -98,6 +98,7 @@ def main() -> None:
         chunk = load_chunk(log, np.asarray(log.frame_times(), np.int64), 0, FRAMES - 1, 0)
         pairs = required_pairs((0, FRAMES - 1), None, (12, 27), args.track_every)
         predictor = RgbdFlowPredictor(params, num_threads=args.threads)
+        encoding = PredictParams(predictor="rgbd-flow").resolved_encoding  # what the predict stage writes
         pred = predictor.predict(chunk, pairs)  # warm-up
         validate_prediction(pred, chunk, pairs, predictor.name)
         wall, cpu, write = [], [], []
@@ -110,7 +111,7 @@ def main() -> None:
             if args.write:
                 t0 = time.perf_counter()
                 write_prediction(Path(tmp) / "pointmaps.mcap", Path(tmp) / "cameras.parquet", chunk, pred, pairs,
-                                 {"stage": "predict"})
+                                 {"stage": "predict"}, encoding=encoding)
                 write.append(time.perf_counter() - t0)
         errors = pose_errors(path, chunk, pred.T_chunk_cam, args.log is None)
     med = float(np.median(wall))
