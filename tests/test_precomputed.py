@@ -307,3 +307,18 @@ def test_until_predict_stops_there_exports_and_a_full_run_reuses_it(oracle, tmp_
     stages = json.loads(summary.read_text())["stages"]
     assert stages["predict"]["executed"] == 0 and stages["predict"]["cached"] > 0
     assert all(stages[s]["executed"] > 0 for s in DOWNSTREAM)
+
+
+def test_rays_round_trip_keeps_the_bytes_with_the_same_encoding(tiny_logs, tmp_path):
+    """rays -> decode -> npz -> precomputed -> rays: re-encoding a decoded rays map gives the same payload."""
+    log = tiny_logs("kubric")
+    rays = ["--set", "predict.encoding=rays", "--progress", "off"]
+    assert run_cli("run", log, "--out", tmp_path / "src", *rays, "--until", "predict") == 0
+    assert run_cli("predictions", "export", tmp_path / "src", tmp_path / "npz", "--format", "npz") == 0
+    assert run_cli("run", log, "--out", tmp_path / "dst", *precomputed_args(tmp_path / "npz"),
+                   "--set", "predict.encoding=rays", "--until", "predict") == 0
+    for unit in sorted(p.name for p in (tmp_path / "src" / "predict").glob("chunk-*")):
+        a = tensor_payloads(tmp_path / "src" / "predict" / unit / "pointmaps.mcap")
+        b = tensor_payloads(tmp_path / "dst" / "predict" / unit / "pointmaps.mcap")
+        assert a == b
+        assert any(b'"codec": "rays"' in m for m in a[topics.PRED_POINTS])
