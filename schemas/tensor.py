@@ -21,8 +21,8 @@ A message is ``uint32 little-endian header length | JSON header | array bytes``.
   on or near its pixel's ray, so the offsets are small or zero and compress to almost nothing (a depth-sensor
   map is exactly on its rays). Error bound per point: ``|P' - P| <= 2**-11 (2 z + |X|)`` (plus float32
   rounding of the decoded value), X the point in camera i, z its depth: at most 3 x 2**-11 = 1.5e-3 of its
-  distance from camera i. Used when every point is finite, 2**-14 < z <= 65000 and every step fits int16, else
-  the map is stored f16s. Decoding needs nothing else.
+  distance from camera i. Used when the camera is rigid, K is a pinhole matrix, every point is finite,
+  2**-14 < z <= 65000 and every step fits int16, else the map is stored f16s. Decoding needs nothing else.
 - ``logq``: for positive arrays (confidences): uint16 steps of ``log2(x)`` of size ``delta``, byte-shuffled.
   Relative error bound ``2**(delta / 2) - 1``: 0.27 % for the default ``delta = 2**-7``. Downstream stages use
   confidences through their ordering and relative thresholds, which this keeps.
@@ -121,23 +121,39 @@ def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> by
     return _pack(h, _shuffle(np.clip(q, 0, 65535).astype("<u2")))
 
 
+def _pinhole(K: np.ndarray) -> bool:
+    """K is a finite pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy != 0."""
+    K = np.asarray(K, np.float64)
+    return bool(K.shape == (3, 3) and np.isfinite(K).all() and K[1, 0] == 0 and (K[2] == [0, 0, 1]).all()
+                and K[0, 0] != 0 and K[1, 1] != 0)
+
+
 def _ray_planes(K: np.ndarray, shape: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) float32 normalised ray coordinates (K^-1 [u, v, 1])_x, _y of every pixel (u, v)."""
+    """(H, W) float32 normalised ray coordinates (K^-1 [u, v, 1])_x, _y of every pixel (u, v) of a pinhole K.
+
+    In closed form with element-wise operations (no LAPACK inverse, whose last bit may differ between
+    machines): the writer and the reader compute the same planes."""
     H, W = shape[:2]
-    Ki = np.linalg.inv(np.asarray(K, np.float64))
+    (fx, s, cx), (_, fy, cy) = np.asarray(K, np.float64)[:2].tolist()
     u, v = np.arange(W, dtype=np.float64)[None], np.arange(H, dtype=np.float64)[:, None]
-    rx = Ki[0, 0] * u + Ki[0, 1] * v + Ki[0, 2]
-    ry = Ki[1, 0] * u + Ki[1, 1] * v + Ki[1, 2]
-    return rx.astype(np.float32), ry.astype(np.float32)
+    ry = (v - cy) / fy
+    rx = (u - cx - s * ry) / fx
+    return rx.astype(np.float32), np.broadcast_to(ry, (H, W)).astype(np.float32)
 
 
 def encode_rays(array: np.ndarray, T_chunk_cam: np.ndarray, K: np.ndarray, eps: float = RAYS_EPS,
                 **meta: Any) -> bytes:
     """``rays`` of an (H, W, 3) map seen by the camera at (4, 4) ``T_chunk_cam`` with (3, 3) intrinsics ``K``
-    (falls back to ``f16s``: behind or at the camera, non-finite, steps beyond int16)."""
+    (falls back to ``f16s``: not an (H, W, 3) map, a camera that is not rigid or a K that is not a pinhole
+    matrix, points behind or at the camera, non-finite values, steps beyond int16)."""
     T = np.asarray(T_chunk_cam, np.float64)
     Kf = np.asarray(K, np.float64)
     shape = list(np.shape(array))
+    R = T[:3, :3] if T.shape == (4, 4) else np.full((3, 3), np.nan)
+    # the decoder applies R to what R^T gave: exact only for a rotation
+    if not (len(shape) == 3 and shape[2] == 3 and np.isfinite(T).all() and _pinhole(Kf)
+            and np.abs(R.T @ R - np.eye(3)).max() <= 1e-6 and np.linalg.det(R) > 0):
+        return encode_f16(array, **meta)
     # camera coordinates X = R^T (P - t), plane by plane in float64 (no BLAS, no (H, W, 3) temporaries)
     d = [np.asarray(array[..., k], np.float64) - T[k, 3] for k in range(3)]
     x, y, z = (T[0, c] * d[0] + T[1, c] * d[1] + T[2, c] * d[2] for c in range(3))

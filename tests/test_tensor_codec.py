@@ -110,6 +110,17 @@ def test_rays_on_their_rays_store_only_depth_and_fall_back_behind_the_camera():
     nan = P.copy()
     nan[0, 0, 1] = np.nan
     assert read_header(encode_rays(nan, T, K))[0].get("codec", "raw") == "raw"
+    # what the decoder could not invert exactly: a camera that is not rigid, a K that is not a pinhole matrix,
+    # a map that is not (H, W, 3)
+    squashed = T.copy()
+    squashed[:3, :3] *= 1.01
+    skewed = K.copy()
+    skewed[1, 0] = 0.5
+    four = np.concatenate([P, P[..., :1]], axis=-1)
+    for args in ((P, squashed, K), (P, T, skewed), (four, T, K)):
+        data = encode_rays(*args)
+        assert read_header(data)[0]["codec"] == "f16s"
+        assert np.allclose(decode_tensor(data)[0], args[0], rtol=2.0 ** -10)
 
 
 @settings(max_examples=60, deadline=None)

@@ -35,9 +35,10 @@ from stages.predictors.base import ChunkInput, ChunkPrediction
 
 
 PREVIEW_MAX_SIDE = 320
-"""Longest side of a confidence preview: larger maps are area-averaged by an integer factor (518x518 -> 259x259,
-640x480 -> 320x240). The dense confidences stay in full; a full-size JPEG of noisy confidences was larger than
-the colour image beside it (174 against 78 kB at 518x518)."""
+"""Longest side of a confidence preview: a larger map is area-averaged to 1/f of its size, f = ceil(longer side /
+320) (518x518 -> 259x259, 640x480 -> 320x240). The dense confidences stay in full; a full-size JPEG of noisy
+confidences was larger than the colour image beside it (174 against 78 kB at 518x518). The preview is not paired
+with the camera's calibration (which is for the full image) in the Foxglove layout."""
 
 
 def confidence_image(confidence: np.ndarray, log_time_ns: int):
