@@ -322,24 +322,19 @@ def rigidity_mask(track: list[np.ndarray], own: int, threshold: float) -> np.nda
         return (r2 < g2).reshape(H, W)  # the radius is the diameter
     static = 4.0 * r2 < g2
     amb = np.flatnonzero(~static & (r2 < g2))
-    if amb.size > r2.size // 8:
+    if amb.size:
         # many ambiguous pixels (noisy maps: a fifth of them on the oracle at 518x518): whole-map differences
         # in the scratch buffer beat gathering their rows (6.6 against 12.3 ms per source frame there)
-        d2 = r2.copy()
-        for i in range(len(track)):
-            for j in range(i + 1, len(track)):
-                if own not in (i, j):
-                    np.maximum(d2, _sq_norm(np.subtract(track[i], track[j], out=buf)), out=d2)
-        static[amb] = d2[amb] < g2
-    elif amb.size:
-        P = np.stack([p.reshape(-1, 3)[amb] for p in track])  # (O, k, 3)
-        d2 = np.zeros(amb.size, np.float32)
+        whole = amb.size > r2.size // 8
+        rows = track if whole else [p.reshape(-1, 3)[amb] for p in track]
+        d2 = np.zeros(r2.size if whole else amb.size, np.float32)
         for i in range(len(track)):
             for j in range(i + 1, len(track)):
                 if own in (i, j):
                     continue  # already in r2
-                np.maximum(d2, _sq_norm(P[i] - P[j]), out=d2)
-        static[amb] = np.maximum(d2, r2[amb]) < g2
+                diff = np.subtract(rows[i], rows[j], out=buf) if whole else rows[i] - rows[j]
+                np.maximum(d2, _sq_norm(diff), out=d2)
+        static[amb] = np.maximum(d2[amb] if whole else d2, r2[amb]) < g2
     return static.reshape(H, W)
 
 
