@@ -12,6 +12,7 @@ from pipeline.params import Runtime, StageParams
 from pipeline.stage import ArtifactSpec, Resources, Stage, StageContext
 from schemas.pairs import required_pairs
 from stages.io.chunks import chunk_ranges
+from stages.io.pointmaps import ENCODINGS
 from stages.predictors.oracle import OracleParams
 from stages.predictors.plugin import PluginParams
 from stages.predictors.precomputed import PrecomputedParams
@@ -42,7 +43,7 @@ class PredictParams(StageParams):
     """Folder of per-chunk prediction files made elsewhere (used when predictor=precomputed)."""
     preview_points: int = 4000
     """Points per frame in the Foxglove preview cloud of pointmaps.mcap."""
-    encoding: Literal["auto", "compact", "rays", "lossless"] = "auto"
+    encoding: Literal[("auto", *ENCODINGS)] = "auto"
     """How dense maps are stored: compact (float16 / quantised deltas, every coordinate within 2**-10 of the
     point's distance, confidences within 0.27 %; schemas/tensor.py), rays (as compact, but each P_i(i) as its
     depth in camera i plus int16 offsets from the pixel rays, every point within 1.5e-3 of its distance from

@@ -16,6 +16,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -81,9 +82,10 @@ def _ordered_map(pool: ThreadPoolExecutor, fn: Callable, items: Iterable, ahead:
         yield pending.popleft().result()
 
 
-ENCODINGS = ("compact", "rays", "lossless")
+Encoding = Literal["compact", "rays", "lossless"]
 """How ``write_prediction`` stores the maps: P_i(i) as ``f16s`` (compact) or ``rays`` (rays), the other P_i(t)
 as ``qdelta`` against it and confidences as ``logq``; or everything as float32 ``raw`` (lossless)."""
+ENCODINGS: tuple[str, ...] = get_args(Encoding)
 
 
 def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: ChunkPrediction,
