@@ -37,8 +37,9 @@ def main() -> None:
         s_a, h = tracker.ranges[k][0], tracker.ranges[k + 1][0]
         g_a, g_h = gts.get([s_a])[0], gts.get([h])[0]
         H, W = g_h.depth_m.shape
-        maps = read_pointmaps(store.output("predict", f"chunk-{k:05d}", "pointmaps.mcap"), {(s_a, s_a), (s_a, h), (h, h)})
-        frames, _, T, K = read_cameras(store.output("predict", f"chunk-{k:05d}", "cameras.parquet"))
+        unit = f"chunk-{k:05d}"
+        maps = read_pointmaps(store.output("predict", unit, "pointmaps.mcap"), {(s_a, s_a), (s_a, h), (h, h)})
+        frames, _, T, K = read_cameras(store.output("predict", unit, "cameras.parquet"))
         j = list(frames).index(h)
         x = maps[(s_a, h)][0].reshape(-1, 3).astype(np.float64)
         shared = maps[(h, h)][0].reshape(-1, 3)

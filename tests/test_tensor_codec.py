@@ -92,13 +92,13 @@ def test_rays_error_bound(depth, lateral, seed):
 
 
 def test_rays_on_their_rays_store_only_depth_and_fall_back_behind_the_camera():
+    import zstandard
+
     from schemas.tensor import encode_rays
 
     P, T, K, X = camera_map(3, 2.0, 0.0, hw=(96, 128))
     on_rays = encode_rays(P, T, K)
     noisy = encode_rays(camera_map(3, 2.0, 3.0, hw=(96, 128))[0], T, K)
-    import zstandard
-
     packed = lambda b: len(zstandard.ZstdCompressor(level=3).compress(b))  # noqa: E731
     assert read_header(on_rays)[0]["codec"] == read_header(noisy)[0]["codec"] == "rays"
     # zero offsets compress away: depth alone, about a third of the float16 map

@@ -26,8 +26,8 @@ from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
 from schemas.mcap_io import (McapArtifactWriter, chunk_messages, message_chunk_offsets, open_reader, read_chunk,
                              read_metadata)
-from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_rays, encode_tensor,
-                            f16_roundtrip, qdelta_step)
+from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_rays,
+                            encode_tensor, f16_roundtrip, qdelta_step)
 
 INDEX_METADATA = "longdpm.pointmap_index"
 LAYOUT_VERSION = "2"
