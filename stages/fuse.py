@@ -106,7 +106,7 @@ class FuseStage(Stage):
                 for done in tracks.add(k, ids[k], pos, conf, links[k - 1] if k else (np.zeros(0, int),) * 2):
                     spill.add(done)
                 # from s_k, not the first owned frame: the static map takes the reference frame's colours
-                src = {f.log_time_ns: f for f in log.read_frames(int(times[s_k]), int(times[mine[-1]]))}
+                src = {f.log_time_ns: f for f in log.read_frames(int(times[s_k]), int(times[mine[-1]]), depth=False)}
                 static_map.add_chunk(S_world[k], ref, src.get(int(times[s_k])))
                 for f in mine:
                     j, lt = row[int(f)], int(times[f])
@@ -210,10 +210,14 @@ class VoxelMap:
         inside = (np.abs(keys) < self._HALF).all(axis=1)
         world, rgb = world[inside], rgb[inside]
         uniq, first = np.unique(self._pack(keys[inside].astype(np.int64)), return_index=True)
-        new = np.flatnonzero(~np.isin(uniq, self._seen, assume_unique=True))[:self.limit - len(self._seen)]
+        at = np.searchsorted(self._seen, uniq)  # both sorted: a merge, not np.isin's and np.union1d's sorts
+        seen = np.zeros(len(uniq), bool)
+        inner = at < len(self._seen)
+        seen[inner] = self._seen[at[inner]] == uniq[inner]
+        new = np.flatnonzero(~seen)[:self.limit - len(self._seen)]
         self._pts.append(world[first[new]])  # in key order
         self._rgb.append(rgb[first[new]])
-        self._seen = np.union1d(self._seen, uniq[new])
+        self._seen = np.insert(self._seen, at[new], uniq[new])
 
     _HALF = 1 << 20
     """Voxel keys span +-2**20 voxels per axis (10**4 times the first chunk's median depth); points beyond are

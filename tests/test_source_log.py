@@ -232,6 +232,28 @@ def test_calibration_nearest_in_time(tmp_path):
     assert not frames[0].K.flags.writeable
 
 
+def test_calibration_per_frame_read_in_windows(tmp_path):
+    """A calibration per frame, changing every frame: each frame of every read range gets its own, whether the
+    range is read once or in overlapping pieces (decoded calibrations are kept between calls), and a read
+    without depth leaves depth out."""
+    with LogWriter(tmp_path / "v.mcap", chunk_size=512) as lw:
+        for i in range(40):
+            K = K_DEFAULT.copy()
+            K[0, 0] = 20.0 + i
+            lw.foxglove_calibration("/camera/calibration", frame_time(i), K)
+            lw.foxglove_compressed("/camera/color", frame_time(i), rgb_pattern(i), "png")
+            lw.foxglove_raw("/camera/depth", frame_time(i), depth_pattern(i), "32FC1")
+    log = SourceLog(tmp_path / "v.mcap")
+    for a, b in [(0, 15), (12, 27), (24, 39), (5, 5), (0, 39)]:
+        frames = log.read_frames(frame_time(a), frame_time(b))
+        assert [f.K[0, 0] for f in frames] == [20.0 + i for i in range(a, b + 1)]
+        assert all(f.depth_m is not None for f in frames)
+    frames = SourceLog(tmp_path / "v.mcap").read_frames(frame_time(3), frame_time(9), depth=False)
+    assert [f.K[0, 0] for f in frames] == [23.0 + i for i in range(7)]
+    assert all(f.depth_m is None for f in frames)
+    np.testing.assert_array_equal(frames[0].rgb, rgb_pattern(3))
+
+
 def test_single_frame_log_gets_depth_at_any_offset(tmp_path):
     with LogWriter(tmp_path / "v.mcap") as lw:
         lw.foxglove_compressed("/camera/color", frame_time(0), rgb_pattern(), "png")

@@ -21,7 +21,7 @@ from __future__ import annotations
 import base64
 import json
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -45,6 +45,8 @@ DEPTH_ENCODINGS = ("32FC1", "16UC1")
 _RAW_LAYOUT = {"rgb8": ("u1", 3), "bgr8": ("u1", 3), "rgba8": ("u1", 4), "bgra8": ("u1", 4), "mono8": ("u1", 1),
                "32FC1": ("f4", 1), "16UC1": ("u2", 1)}
 _MESSAGE_INDEX_OPCODE = 0x07
+_CAL_CACHE_MAX = 4096
+"""Decoded calibrations a reader keeps between calls (by log time); beyond that the cache starts again."""
 _ROLE_FLAG = {"image": "--image-topic", "depth": "--depth-topic", "calibration": "--calibration-topic"}
 
 
@@ -108,6 +110,7 @@ class SourceLog:
                              f"pass --image-topic with a topic that has frames ({self._listing()})")
         self._times: np.ndarray | None = None
         self._calibration: tuple[np.ndarray, list[tuple[np.ndarray, tuple[int, int]]]] | None = None
+        self._cal_cache: dict[int, list[tuple[np.ndarray, tuple[int, int]]]] = {}
         self._size: tuple[int, int] | None = None
 
     # ------------------------------------------------------------------ public API
@@ -127,12 +130,15 @@ class SourceLog:
                                  f"pass --image-topic with a topic that has frames ({self._listing()})")
         return self._times
 
-    def read_frames(self, start_ns: int, end_ns: int) -> list[Frame]:
+    def read_frames(self, start_ns: int, end_ns: int, depth: bool = True) -> list[Frame]:
         """Frames with ``start_ns <= log_time_ns <= end_ns`` in time order, read through the index. Depth is
-        the nearest depth message within half the median frame period; K the nearest calibration."""
+        the nearest depth message within half the median frame period (``depth=False``: not read, None); K the
+        nearest calibration."""
         if end_ns < start_ns:
             return []
         sel = self.selection
+        if not depth:
+            sel = replace(sel, depth_topic=None)
         tol = self._depth_tolerance_ns()
         topics = [sel.image_topic] + ([sel.depth_topic] if sel.depth_topic else [])
         if sel.depth_topic is None:
@@ -248,10 +254,16 @@ class SourceLog:
                     raise self._corrupt(exc) from exc
                 yield item
 
-    def _indexed_times(self, channel_id: int) -> np.ndarray | None:
-        """Log times of a channel from the per-chunk MessageIndex records, or None if the file lacks them."""
-        offsets = [ci.message_index_offsets.get(channel_id) for ci in self._summary.chunk_indexes]
-        if not offsets or any(not ci.message_index_offsets for ci in self._summary.chunk_indexes):
+    def _indexed_times(self, channel_id: int, start_ns: int | None = None,
+                       end_ns: int | None = None) -> np.ndarray | None:
+        """Sorted log times of a channel from the per-chunk MessageIndex records (nothing decompressed), or None
+        if the file lacks them; with a window, only ``start_ns <= t <= end_ns`` (only the chunks that overlap it
+        are looked at)."""
+        window = start_ns is not None
+        chunks = [ci for ci in self._summary.chunk_indexes
+                  if not window or (ci.message_end_time >= start_ns and ci.message_start_time <= end_ns)]
+        offsets = [ci.message_index_offsets.get(channel_id) for ci in chunks]
+        if (not offsets and not window) or any(not ci.message_index_offsets for ci in chunks):
             return None
         parts = []
         try:
@@ -266,7 +278,9 @@ class SourceLog:
                     parts.append(np.frombuffer(fh.read(nbytes), dtype="<u8").reshape(-1, 2)[:, 0])
         except (struct.error, ValueError, OSError):
             return None
-        times = np.concatenate(parts).astype(np.int64) if parts else np.zeros(0, np.int64)
+        times = np.sort(np.concatenate(parts).astype(np.int64)) if parts else np.zeros(0, np.int64)
+        if window:
+            return times[(times >= start_ns) & (times <= end_ns)]
         if self._counts is not None and len(times) != self._counts.get(channel_id, 0):
             return None
         return times
@@ -394,29 +408,76 @@ class SourceLog:
             raise self._undecodable(topic, info.schema_name, message.log_time, exc) from exc
 
     def _load_calibration(self, start_ns: int, end_ns: int) -> None:
-        """Calibrations in [start - 1 s, end + 1 s], else the nearest one before or after: reading only that
-        window keeps a chunk's read cost independent of the video length."""
+        """The calibrations the frames in [start, end] use: the nearest valid one in [start - 1 s, end + 1 s], else
+        the nearest one before or after. Reading only that window keeps a chunk's read cost independent of the
+        video length; with message indexes only the nearest messages are decompressed (and kept for the next
+        call), not the whole window, whose chunks may also carry ground truth."""
         topic = self.selection.calibration_topic
         window = 1_000_000_000
+        candidates = self._indexed_times(self._channels[topic].id, start_ns - window, end_ns + window)
+        if candidates is None or len(candidates) == 0:
+            self._calibration = self._calibration_from(self._calibration_messages(start_ns, end_ns, window))
+            return
+        frames = self.frame_times()
+        wanted = np.unique(np.concatenate([frames[(frames >= start_ns) & (frames <= end_ns)], [start_ns, end_ns]]))
+        while True:  # the nearest candidate of every wanted time; an invalid one leaves the candidates
+            need = {int(candidates[nearest_index(candidates, int(t))]) for t in wanted} if len(candidates) else set()
+            self._decode_calibrations(sorted(t for t in need if t not in self._cal_cache))
+            invalid = [t for t in need if not self._cal_cache[t]]
+            if not invalid:
+                break
+            candidates = candidates[~np.isin(candidates, invalid)]
+        times = [t for t in sorted(need) for _ in self._cal_cache[t]]
+        self._calibration = (np.array(times, dtype=np.int64), [c for t in sorted(need) for c in self._cal_cache[t]])
+
+    def _calibration_messages(self, start_ns: int, end_ns: int, window: int) -> list[Message]:
+        """Every calibration message in the window, else the nearest one before and after (a file without
+        message indexes, or no calibration near the range)."""
+        topic = self.selection.calibration_topic
         messages = list(m for _, _, m in self._iter([topic], start_ns - window, end_ns + window))
         if not messages:
             before = next(self._iter_reverse([topic], start_ns), None)
             after = next((m for _, _, m in self._iter([topic], end_ns, None)), None)
             messages = [m for m in (before, after) if m is not None]
+        return messages
+
+    def _decode_calibrations(self, times: list[int]) -> None:
+        """Decode the calibration messages at exactly these log times (one pass) into ``_cal_cache``."""
+        if not times:
+            return
+        if len(self._cal_cache) > _CAL_CACHE_MAX:
+            self._cal_cache.clear()  # bounded: memory stays flat in video length
+        wanted = set(times)
+        for t in times:
+            self._cal_cache[t] = []
+        for _, _, message in self._iter([self.selection.calibration_topic], times[0], times[-1]):
+            if message.log_time in wanted:
+                parsed = self._parse_calibration(message)
+                if parsed is not None:
+                    self._cal_cache[message.log_time].append(parsed)
+
+    def _calibration_from(self, messages: list[Message]) -> tuple[np.ndarray, list]:
         times, Ks = [], []
         for message in messages:
-            try:
-                msg = self._decoder(self._channels[topic].id)(message.data)
-                K = np.asarray(_get(msg, "K", "k"), dtype=np.float64).reshape(3, 3)
-                size = (int(_get(msg, "width") or 0), int(_get(msg, "height") or 0))
-            except Exception as exc:
-                raise self._undecodable(topic, self._channels[topic].schema_name, message.log_time, exc) from exc
-            if K[0, 0] <= 0 or K[1, 1] <= 0:
-                continue  # ROS: an all-zero K means "uncalibrated"
-            K.setflags(write=False)
-            times.append(message.log_time)
-            Ks.append((K, size))
-        self._calibration = (np.array(times, dtype=np.int64), Ks)
+            parsed = self._parse_calibration(message)
+            if parsed is not None:
+                times.append(message.log_time)
+                Ks.append(parsed)
+        return np.array(times, dtype=np.int64), Ks
+
+    def _parse_calibration(self, message: Message) -> tuple[np.ndarray, tuple[int, int]] | None:
+        """(K, (width, height)) of one calibration message; None for an uncalibrated one."""
+        topic = self.selection.calibration_topic
+        try:
+            msg = self._decoder(self._channels[topic].id)(message.data)
+            K = np.asarray(_get(msg, "K", "k"), dtype=np.float64).reshape(3, 3)
+            size = (int(_get(msg, "width") or 0), int(_get(msg, "height") or 0))
+        except Exception as exc:
+            raise self._undecodable(topic, self._channels[topic].schema_name, message.log_time, exc) from exc
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            return None  # ROS: an all-zero K means "uncalibrated"
+        K.setflags(write=False)
+        return K, size
 
     def _iter_reverse(self, topics: list[str], end_ns: int) -> Iterator[Message]:
         """Messages at or before ``end_ns``, newest first (for the nearest earlier calibration)."""
@@ -502,7 +563,7 @@ def _colour_array(msg: Any, schema_name: str) -> np.ndarray:
         img = cv2.imdecode(np.frombuffer(_data(msg), np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise _Undecodable(f"OpenCV cannot decode the {_get(msg, 'format')!r} payload")
-        return np.ascontiguousarray(img[:, :, ::-1])
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # the same bytes as img[:, :, ::-1], 10x faster
     arr, encoding = _raw_array(msg)
     if encoding == "mono8":
         return np.repeat(arr, 3, axis=2)
