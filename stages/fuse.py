@@ -16,6 +16,7 @@ length.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import Literal
 
 import cv2
@@ -90,23 +91,35 @@ class FuseStage(Stage):
         log = SourceLog(ctx.source.path, ctx.source.image_topic, ctx.source.depth_topic,
                         ctx.source.calibration_topic)
         ctx.progress.start("fuse", K_chunks)
-        with McapArtifactWriter(ctx.out / "world.mcap", provenance=ctx.provenance(self.name)) as w:
+
+        def load(k: int):
+            """Chunk k's cameras, maps (its owned frames' P_i(i), its reference row) and source frames."""
+            mine = np.flatnonzero(owner == k)
+            unit = f"chunk-{k:05d}"
+            cam_frames, _, T_chunk_cam, K = read_cameras(ctx.input("predict", unit, "cameras.parquet"))
+            s_k, e_k = ranges[k]
+            maps = read_pointmaps(ctx.input("predict", unit, "pointmaps.mcap"),
+                                  {(int(f), int(f)) for f in mine} | {(s_k, t) for t in range(s_k, e_k + 1)})
+            # from s_k, not the first owned frame: the static map takes the reference frame's colours
+            src = {f.log_time_ns: f for f in log.read_frames(int(times[s_k]), int(times[mine[-1]]), depth=False)}
+            return mine, cam_frames, T_chunk_cam, K, maps, src
+
+        with McapArtifactWriter(ctx.out / "world.mcap", provenance=ctx.provenance(self.name)) as w, \
+                ThreadPoolExecutor(1) as reader:
+            # chunk k + 1 is read while chunk k is fused: two chunks in memory at most
+            ahead = reader.submit(load, 0)
             for k in range(K_chunks):
-                mine = np.flatnonzero(owner == k)
-                unit = f"chunk-{k:05d}"
-                cam_frames, _, T_chunk_cam, K = read_cameras(ctx.input("predict", unit, "cameras.parquet"))
+                mine, cam_frames, T_chunk_cam, K, maps, src = ahead.result()
+                if k + 1 < K_chunks:
+                    ahead = reader.submit(load, k + 1)
                 row = {int(f): j for j, f in enumerate(cam_frames)}
                 s_k, e_k = ranges[k]
-                maps = read_pointmaps(ctx.input("predict", unit, "pointmaps.mcap"),
-                                      {(int(f), int(f)) for f in mine} | {(s_k, t) for t in range(s_k, e_k + 1)})
                 ref = [maps[(s_k, t)] for t in range(s_k, e_k + 1)]
                 nodes = seeds[k]
                 pos = np.stack([S_world[k].apply(P.reshape(-1, 3)[nodes]) for P, _ in ref], axis=1)
                 conf = np.stack([C.reshape(-1)[nodes] for _, C in ref], axis=1)
                 for done in tracks.add(k, ids[k], pos, conf, links[k - 1] if k else (np.zeros(0, int),) * 2):
                     spill.add(done)
-                # from s_k, not the first owned frame: the static map takes the reference frame's colours
-                src = {f.log_time_ns: f for f in log.read_frames(int(times[s_k]), int(times[mine[-1]]), depth=False)}
                 static_map.add_chunk(S_world[k], ref, src.get(int(times[s_k])))
                 for f in mine:
                     j, lt = row[int(f)], int(times[f])
