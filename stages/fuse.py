@@ -191,6 +191,12 @@ class FuseStage(Stage):
         w.protobuf(topics.WORLD_STATIC_MAP, fx.point_cloud(pts, rgb, WORLD_FRAME, lt0), lt0)
 
 
+def _all3(flags: np.ndarray) -> np.ndarray:
+    """(N,) rows of an (N, 3) bool array that are all True (column ands: several times faster than
+    ``all(axis=1)`` over a length-3 axis)."""
+    return flags[:, 0] & flags[:, 1] & flags[:, 2]
+
+
 STILL_MARGIN = 1e-4
 """Relative margin of the float32 pass of :func:`still_pixels`: its squared distances are within 3e-7 of the float64
 ones, so only pixels this close to the threshold are decided in float64."""
@@ -241,14 +247,14 @@ class VoxelMap:
         pts0 = P0.reshape(-1, 3).astype(np.float64)
         depth = np.maximum(pts0[:, 2], 1e-9)
         conf = C0.reshape(-1)
-        ok = (np.isfinite(pts0).all(axis=1) & still_pixels([P for P, _ in ref], (self.STATIC_REL * depth) ** 2)
+        ok = (_all3(np.isfinite(P0.reshape(-1, 3))) & still_pixels([P for P, _ in ref], (self.STATIC_REL * depth) ** 2)
               & (conf >= np.median(conf)))
         world = S_world.apply(pts0[ok])
         if self.voxel is None:
             self.voxel = 0.01 * float(np.median(S_world.scale * depth[ok])) if ok.any() else 1.0
         rgb = (frame.rgb.reshape(-1, 3)[ok] if frame is not None else np.full((int(ok.sum()), 3), 200, np.uint8))
         keys = np.floor(world / self.voxel)
-        inside = (np.abs(keys) < self._HALF).all(axis=1)
+        inside = _all3(np.abs(keys) < self._HALF)
         world, rgb = world[inside], rgb[inside]
         uniq, first = np.unique(self._pack(keys[inside].astype(np.int64)), return_index=True)
         at = np.searchsorted(self._seen, uniq)  # both sorted: a merge, not np.isin's and np.union1d's sorts
