@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stages.fuse import STILL_MARGIN, still_pixels
+from stages.geometry.fusion import STILL_MARGIN, still_pixels
 
 
 def reference(track: list[np.ndarray], threshold2: np.ndarray) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""Chaining pairwise similarities into chunk-to-world transforms, and picking which chunk places each frame."""
+"""Chaining pairwise similarities into chunk-to-world transforms, picking which chunk places each frame, and the
+static test of the fused static map."""
 
 from __future__ import annotations
 
@@ -30,3 +31,34 @@ def frame_owner(ranges: list[tuple[int, int]], n_frames: int, rule: str) -> np.n
         owner[f[better]] = k
         best[f[better]] = d[better]
     return owner
+
+
+STILL_MARGIN = 1e-4
+"""Relative margin of the float32 pass of :func:`still_pixels`: its squared distances are within 3e-7 of the float64
+ones, so only pixels this close to the threshold are decided in float64."""
+
+
+def still_pixels(track: list[np.ndarray], threshold2: np.ndarray) -> np.ndarray:
+    """(N,) bool: ``max_t ||P_t - P_0||^2 < threshold2`` for the maps ``track`` (each (H, W, 3) or (N, 3), P_0 =
+    ``track[0]``), the distance computed in float64. Decided in float32 where the margin is clear (6x faster at
+    640x480) and in float64 for the pixels near the threshold or not finite: the float64 answer everywhere."""
+    base = track[0].reshape(-1, 3)
+    moved = np.zeros(len(base), np.float32)  # a running max: no (L, N) stack
+    d = np.empty(base.shape, np.float32)
+    ones = np.ones(3, np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is an inf, decided in float64 below
+        for P in track[1:]:
+            np.subtract(P.reshape(-1, 3), base, out=d, dtype=np.float32)
+            np.multiply(d, d, out=d)
+            np.maximum(moved, d @ ones, out=moved)  # a matrix-vector product: 4x faster than einsum here
+        sure_still = moved < threshold2 * (1.0 - STILL_MARGIN)
+        sure_moved = moved >= threshold2 * (1.0 + STILL_MARGIN)
+    near = np.flatnonzero(~(sure_still | sure_moved) | ~np.isfinite(moved))
+    if near.size:
+        base64 = base[near].astype(np.float64)
+        moved64 = np.zeros(near.size)
+        for P in track:
+            d = P.reshape(-1, 3)[near] - base64
+            np.maximum(moved64, np.einsum("ij,ij->i", d, d), out=moved64)
+        sure_still[near] = moved64 < threshold2[near]
+    return sure_still
