@@ -40,17 +40,20 @@ ones, so only pixels this close to the threshold are decided in float64."""
 
 def still_pixels(track: list[np.ndarray], threshold2: np.ndarray) -> np.ndarray:
     """(N,) bool: ``max_t ||P_t - P_0||^2 < threshold2`` for the maps ``track`` (each (H, W, 3) or (N, 3), P_0 =
-    ``track[0]``), the distance computed in float64. Decided in float32 where the margin is clear (6x faster at
+    ``track[0]``), the distance computed in float64. Decided in float32 where the margin is clear (7x faster at
     640x480) and in float64 for the pixels near the threshold or not finite: the float64 answer everywhere."""
     base = track[0].reshape(-1, 3)
     moved = np.zeros(len(base), np.float32)  # a running max: no (L, N) stack
     d = np.empty(base.shape, np.float32)
-    ones = np.ones(3, np.float32)
+    s = np.empty(len(base), np.float32)
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is an inf, decided in float64 below
         for P in track[1:]:
             np.subtract(P.reshape(-1, 3), base, out=d, dtype=np.float32)
             np.multiply(d, d, out=d)
-            np.maximum(moved, d @ ones, out=moved)  # a matrix-vector product: 4x faster than einsum here
+            # column adds, not einsum (3x slower here) nor BLAS (slow when other processes hold the cores)
+            np.add(d[:, 0], d[:, 1], out=s)
+            s += d[:, 2]
+            np.maximum(moved, s, out=moved)
         sure_still = moved < threshold2 * (1.0 - STILL_MARGIN)
         sure_moved = moved >= threshold2 * (1.0 + STILL_MARGIN)
     near = np.flatnonzero(~(sure_still | sure_moved) | ~np.isfinite(moved))
