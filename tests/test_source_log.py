@@ -12,6 +12,7 @@ from mcap.reader import make_reader
 from mcap.writer import IndexType
 
 from pipeline.errors import InputError
+from stages.io import source_log
 from stages.io.source_log import Frame, SourceLog, TopicSelection
 
 JPEG_TOL = 12  # max abs pixel error of a q95 JPEG of the smooth test pattern
@@ -232,10 +233,12 @@ def test_calibration_nearest_in_time(tmp_path):
     assert not frames[0].K.flags.writeable
 
 
-def test_calibration_per_frame_read_in_windows(tmp_path):
+@pytest.mark.parametrize("cache_max", [4096, 5])
+def test_calibration_per_frame_read_in_windows(tmp_path, monkeypatch, cache_max):
     """A calibration per frame, changing every frame: each frame of every read range gets its own, whether the
-    range is read once or in overlapping pieces (decoded calibrations are kept between calls), and a read
-    without depth leaves depth out."""
+    range is read once or in overlapping pieces (decoded calibrations are kept between calls, in a cache that
+    starts again past its cap), and a read without depth leaves depth out."""
+    monkeypatch.setattr(source_log, "_CAL_CACHE_MAX", cache_max)
     with LogWriter(tmp_path / "v.mcap", chunk_size=512) as lw:
         for i in range(40):
             K = K_DEFAULT.copy()

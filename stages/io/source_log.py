@@ -418,6 +418,8 @@ class SourceLog:
         if candidates is None or len(candidates) == 0:
             self._calibration = self._calibration_from(self._calibration_messages(start_ns, end_ns, window))
             return
+        if len(self._cal_cache) > _CAL_CACHE_MAX:
+            self._cal_cache.clear()  # bounded: memory stays flat in video length (before this call's lookups)
         frames = self.frame_times()
         wanted = np.unique(np.concatenate([frames[(frames >= start_ns) & (frames <= end_ns)], [start_ns, end_ns]]))
         while True:  # the nearest candidate of every wanted time; an invalid one leaves the candidates
@@ -445,8 +447,6 @@ class SourceLog:
         """Decode the calibration messages at exactly these log times (one pass) into ``_cal_cache``."""
         if not times:
             return
-        if len(self._cal_cache) > _CAL_CACHE_MAX:
-            self._cal_cache.clear()  # bounded: memory stays flat in video length
         wanted = set(times)
         for t in times:
             self._cal_cache[t] = []
