@@ -9,9 +9,9 @@ Outputs: per-frame camera poses T_world_cam (poses.parquet), chunk-to-world simi
 (chunk_to_world.parquet), global 3D trajectories (tracks.parquet, sorted by track id), and world.mcap with the
 Foxglove channels (decimated coloured cloud per frame, camera transforms, confidence image, calibration, source
 image, trajectories and the camera path as line strips, a decimated static map); dense world points come from
-predict's maps and chunk_to_world (``stages.io.world.world_points``). Dense data streams one chunk at a time, the
-track samples spill to disk and are sorted one id bucket at a time (``stages.io.tracks``): memory flat in video
-length.
+predict's maps and chunk_to_world (``stages.io.world.world_points``). Dense data streams one chunk at a time (the
+next one is read ahead on a helper thread, so two are in memory at most), the track samples spill to disk and
+are sorted one id bucket at a time (``stages.io.tracks``): memory flat in video length.
 """
 
 from __future__ import annotations
