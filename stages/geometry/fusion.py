@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from stages.geometry.sim3 import Sim3
+from stages.geometry.vectors import sq_norms
 
 
 def chain_to_world(S_a_b: list[Sim3]) -> list[Sim3]:
@@ -49,18 +50,14 @@ def still_pixels(track: list[np.ndarray], threshold2: np.ndarray) -> np.ndarray:
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is an inf, decided in float64 below
         for P in track[1:]:
             np.subtract(P.reshape(-1, 3), base, out=d, dtype=np.float32)
-            np.multiply(d, d, out=d)
-            # column adds, not einsum (3x slower here) nor BLAS (slow when other processes hold the cores)
-            np.add(d[:, 0], d[:, 1], out=s)
-            s += d[:, 2]
-            np.maximum(moved, s, out=moved)
+            np.maximum(moved, sq_norms(d, out=s), out=moved)
         sure_still = moved < threshold2 * (1.0 - STILL_MARGIN)
         sure_moved = moved >= threshold2 * (1.0 + STILL_MARGIN)
     near = np.flatnonzero(~(sure_still | sure_moved) | ~np.isfinite(moved))
     if near.size:
         base64 = base[near].astype(np.float64)
         moved64 = np.zeros(near.size)
-        for P in track:
+        for P in track[1:]:
             d = P.reshape(-1, 3)[near] - base64
             np.maximum(moved64, np.einsum("ij,ij->i", d, d), out=moved64)
         sure_still[near] = moved64 < threshold2[near]

@@ -96,6 +96,7 @@ from pydantic import Field
 from pipeline.params import StageParams
 from stages.geometry.pose_chain import shared_camera_translation, sim3_from_shared_cameras
 from stages.geometry.sim3 import Sim3, irls_sim3, umeyama_sim3
+from stages.geometry.vectors import sq_norms
 
 __all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "register_pair", "rigidity_mask",
            "confidence_gate"]
@@ -284,18 +285,8 @@ def _median_depths(own_a: list[np.ndarray], own_b: list[np.ndarray], T_a: np.nda
     return ma, mb, 1.0
 
 
-# Hot loops use ufuncs only, never BLAS: multithreaded OpenBLAS on (N, 3) x (3,) products is barely faster when
-# the machine is idle and 5-10x slower when other processes hold the cores (measured on 2 CPUs).
-def _sq_norm(d: np.ndarray) -> np.ndarray:
-    """Squared norms of (..., 3) float32 vectors, computed in place on ``d``: (N,)."""
-    np.multiply(d, d, out=d)
-    s = np.add(d[..., 0], d[..., 1])
-    s += d[..., 2]
-    return s.reshape(-1)
-
-
 def _apply(S: Sim3, x: np.ndarray) -> np.ndarray:
-    """``S.apply`` for (N, 3) points in float64 without BLAS (see above)."""
+    """``S.apply`` for (N, 3) points in float64 without BLAS (``stages.geometry.vectors`` says why)."""
     A = S.scale * S.R
     x = x.astype(np.float64, copy=False)
     return x[:, 0:1] * A[:, 0] + x[:, 1:2] * A[:, 1] + x[:, 2:3] * A[:, 2] + S.t
@@ -317,7 +308,7 @@ def rigidity_mask(track: list[np.ndarray], own: int, threshold: float) -> np.nda
     buf = np.empty_like(base)  # one scratch buffer: fresh multi-MB temporaries cost page faults every time
     for j, p in enumerate(track):
         if j != own:
-            np.maximum(r2, _sq_norm(np.subtract(p, base, out=buf)), out=r2)
+            np.maximum(r2, sq_norms(np.subtract(p, base, out=buf)), out=r2)
     if len(track) == 2:
         return (r2 < g2).reshape(H, W)  # the radius is the diameter
     static = 4.0 * r2 < g2
@@ -333,7 +324,7 @@ def rigidity_mask(track: list[np.ndarray], own: int, threshold: float) -> np.nda
                 if own in (i, j):
                     continue  # already in r2
                 diff = np.subtract(rows[i], rows[j], out=buf) if whole else rows[i] - rows[j]
-                np.maximum(d2, _sq_norm(diff), out=d2)
+                np.maximum(d2, sq_norms(diff), out=d2)
         static[amb] = np.maximum(d2[amb] if whole else d2, r2[amb]) < g2
     return static.reshape(H, W)
 
@@ -394,7 +385,7 @@ class _Fit:
 
 def _rms_rel(src: np.ndarray, dst: np.ndarray, S: Sim3, unit: float) -> tuple[float, np.ndarray]:
     r = _apply(S, src) - dst
-    rel = np.sqrt(_sq_norm(r)) / unit
+    rel = np.sqrt(sq_norms(r)) / unit
     return float(np.sqrt(np.mean(rel ** 2))), rel
 
 

@@ -429,8 +429,8 @@ class SourceLog:
             if not invalid:
                 break
             candidates = candidates[~np.isin(candidates, invalid)]
-        times = [t for t in sorted(need) for _ in self._cal_cache[t]]
-        self._calibration = (np.array(times, dtype=np.int64), [c for t in sorted(need) for c in self._cal_cache[t]])
+        pairs = [(t, c) for t in sorted(need) for c in self._cal_cache[t]]
+        self._calibration = (np.array([t for t, _ in pairs], dtype=np.int64), [c for _, c in pairs])
 
     def _calibration_messages(self, start_ns: int, end_ns: int, window: int) -> list[Message]:
         """Every calibration message in the window, else the nearest one before and after (a file without
