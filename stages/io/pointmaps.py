@@ -27,7 +27,7 @@ from schemas.frames import CAMERA_FRAME, chunk_frame
 from schemas.mcap_io import (McapArtifactWriter, chunk_messages, message_chunk_offsets, open_reader, read_chunk,
                              read_metadata)
 from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_rays,
-                            encode_tensor, f16_roundtrip, qdelta_step)
+                            encode_tensor, qdelta_step)
 
 INDEX_METADATA = "longdpm.pointmap_index"
 LAYOUT_VERSION = "2"
@@ -101,16 +101,15 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
     frame_id = chunk_frame(chunk.chunk)
     idx = preview_indices(H, W, preview_points)
     index: list[list] = []       # [kind, source, target, log_time_ns, message ordinal]
-    own: dict[int, bytes] = {}   # i -> the P_i(i) payload (rays: encoded once, also for its reference)
+    own: dict[int, bytes] = {}   # i -> the P_i(i) payload, encoded once (also for its reference)
     refs: dict[int, np.ndarray] = {}
     sources = list(dict.fromkeys(i for i, t in pairs if i == t))
 
     def reference(i: int) -> np.ndarray:
-        """P_i(i) as the reader will decode it: each P_i(t) is coded against that."""
-        if encoding != "rays":
-            return f16_roundtrip(pred.points[(i, i)])
-        own[i] = encode_rays(pred.points[(i, i)], pred.T_chunk_cam[pos[i]], pred.K[pos[i]],
-                             source_frame=i, target_frame=i)
+        """P_i(i) as the reader will decode it from its payload: each P_i(t) is coded against that."""
+        P, meta = pred.points[(i, i)], {"source_frame": i, "target_frame": i}
+        own[i] = (encode_rays(P, pred.T_chunk_cam[pos[i]], pred.K[pos[i]], **meta) if encoding == "rays"
+                  else encode_f16(P, **meta))
         return decode_tensor(own[i])[0]
 
     def encode(pair: tuple[int, int]) -> tuple[bytes, bytes, object]:
@@ -121,10 +120,7 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
         preview = confidence_image(C, int(chunk.log_time_ns[pos[t]])) if i == t else None
         if lossless:
             return encode_tensor(P.astype(np.float32), **meta), encode_tensor(C.astype(np.float32), **meta), preview
-        if i == t:
-            points = own[i] if i in own else encode_f16(P, **meta)
-        else:
-            points = encode_qdelta(P, refs[i], step=steps[i], **meta)
+        points = own[i] if i == t else encode_qdelta(P, refs[i], step=steps[i], **meta)
         return points, encode_logq(C, **meta), preview
 
     with McapArtifactWriter(path, provenance=provenance, chunk_per_message=True) as w, \
