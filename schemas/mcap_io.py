@@ -7,6 +7,8 @@ intermediate opened in Foxglove says what made it. Atomicity is the store's job:
 from __future__ import annotations
 
 import json
+import struct
+import threading
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -160,6 +162,36 @@ def chunk_messages(chunk) -> list:
     from mcap.records import Message
 
     return [r for r in breakup_chunk(chunk) if isinstance(r, Message)]
+
+
+_ZSTD = threading.local()
+
+
+def chunk_payloads(chunk) -> list[memoryview]:
+    """The data of a Chunk record's messages, in order, as views into the decompressed chunk: what
+    :func:`chunk_messages` gives as ``.data`` without copying each payload out of a stream (a dense map is
+    megabytes; the copy was a tenth of its decode)."""
+    from mcap.opcode import Opcode
+
+    if chunk.compression == "zstd":
+        dctx = getattr(_ZSTD, "dctx", None)
+        if dctx is None:  # a context per thread: they are not thread-safe, and making one per call costs
+            import zstandard
+
+            dctx = _ZSTD.dctx = zstandard.ZstdDecompressor()
+        data = memoryview(dctx.decompress(chunk.data, max_output_size=chunk.uncompressed_size))
+    elif chunk.compression == "":
+        data = memoryview(chunk.data)
+    else:
+        return [memoryview(m.data) for m in chunk_messages(chunk)]
+    out, pos = [], 0
+    while pos + 9 <= len(data):
+        opcode, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+        body = pos + 9
+        if opcode == Opcode.MESSAGE:  # channel id u16, sequence u32, log and publish time u64, then the data
+            out.append(data[body + 22:body + length])
+        pos = body + length
+    return out
 
 
 def read_chunk_messages(fh, offset: int) -> list:

@@ -14,7 +14,10 @@ A message is ``uint32 little-endian header length | JSON header | array bytes``.
   coordinate: ``eps / 2 * ||R||`` (plus float32 rounding); with the default ``eps = 2**-9`` that is
   ``2**-10 * ||R||`` (9.8e-4 of the source pixel's distance from the chunk origin, about its depth). Static pixels move by less than a step
   between times and store zeros, which compress to almost nothing. When a step count would not fit in int16,
-  the map is stored f16s instead. Decoding needs the reference: :func:`decode_tensor` takes it.
+  the map is stored f16s instead. Decoding needs the reference: :func:`decode_tensor` takes it. Most steps fit
+  in a byte (static pixels move by a few steps, a map is noise around zero), so when at most an eighth of them
+  do not, the steps are int8 (``"width": 1``) and the ``"wide"`` others follow as uint32 flat indices and int16
+  values: half the bytes to decompress and no byte planes to interleave, the same decoded floats.
 - ``rays``: for a point map P_i(i) in the chunk frame, in camera i (``T_chunk_cam`` and ``K`` in the header):
   each pixel's depth z as float16 and its point's offset from the pixel's ray, (x / z, y / z) minus the ray's
   normalised coordinates, as int16 steps of ``eps`` (default 2**-10), byte-shuffled. A predictor's point lies
@@ -25,7 +28,11 @@ A message is ``uint32 little-endian header length | JSON header | array bytes``.
   2**-14 < z <= 65000 and every step fits int16, else the map is stored f16s. Decoding needs nothing else.
 - ``logq``: for positive arrays (confidences): uint16 steps of ``log2(x)`` of size ``delta``, byte-shuffled.
   Relative error bound ``2**(delta / 2) - 1``: 0.27 % for the default ``delta = 2**-7``. Downstream stages use
-  confidences through their ordering and relative thresholds, which this keeps.
+  confidences through their ordering and relative thresholds, which this keeps. A map's steps usually span
+  fewer than 256 values: then they are stored as uint8 offsets from the ``"base"`` of the densest 256-step
+  window (``"width": 1``), the steps outside it as ``"wide"`` exceptions as in ``qdelta``.
+
+Headers without ``"width"`` (older files) are the two-byte planes; both widths decode to the same arrays.
 
 Channels with this encoding have no schema, so Foxglove lists them without trying to decode them; every dense
 channel has a Foxglove-viewable preview beside it.
@@ -58,10 +65,37 @@ def _shuffle(a: np.ndarray) -> bytes:
 
 
 def _unshuffle(buf, offset: int, dtype: str, shape: list[int]) -> np.ndarray:
-    planes = np.frombuffer(buf, dtype=np.uint8, offset=offset).reshape(2, -1)
-    out = np.empty((planes.shape[1], 2), np.uint8)
-    out[:, 0], out[:, 1] = planes
+    n = int(np.prod(shape, dtype=np.int64))
+    planes = np.frombuffer(buf, dtype=np.uint8, count=2 * n, offset=offset).reshape(2, -1)
+    out = planes[1].astype("<u2")  # high << 8 | low: whole-plane integer passes, twice as fast as byte scatter
+    out <<= 8
+    out |= planes[0]
     return out.view(dtype).reshape(shape)
+
+
+NARROW_MAX_WIDE = 8
+"""A map is stored one byte per step when at most 1 / NARROW_MAX_WIDE of its steps need the wide exceptions."""
+
+
+def _narrow(steps: np.ndarray, offset: int, dtype: str, wide_dtype: str) -> tuple[bytes, int] | None:
+    """(payload, number of wide steps) of integer ``steps`` as one byte each, ``steps - offset`` in ``dtype``
+    (``i1`` or ``u1``), then the steps outside that byte's range as uint32 flat indices and ``wide_dtype``
+    values (their byte is 0); None when more than 1 / NARROW_MAX_WIDE of them are wide."""
+    flat = steps.reshape(-1)
+    info = np.iinfo(dtype)
+    small = flat.astype(np.int32) - offset
+    wide = np.flatnonzero((small < info.min) | (small > info.max))
+    if wide.size > flat.size // NARROW_MAX_WIDE:
+        return None
+    small[wide] = 0
+    return (small.astype(dtype).tobytes() + wide.astype("<u4").tobytes() + flat[wide].astype(wide_dtype).tobytes(),
+            int(wide.size))
+
+
+def _wide(buf, offset: int, n: int, n_wide: int, wide_dtype: str) -> tuple[np.ndarray, np.ndarray]:
+    """(flat indices, values) of the wide exceptions after ``n`` one-byte steps."""
+    idx = np.frombuffer(buf, "<u4", count=n_wide, offset=offset + n).astype(np.intp)
+    return idx, np.frombuffer(buf, wide_dtype, count=n_wide, offset=offset + n + 4 * n_wide)
 
 
 def encode_tensor(array: np.ndarray, **meta: Any) -> bytes:
@@ -108,7 +142,11 @@ def encode_qdelta(array: np.ndarray, reference: np.ndarray, eps: float = QDELTA_
     if not np.abs(q).max(initial=0) <= 32767:             # also false for NaN
         return encode_f16(array, **meta)
     h = {"dtype": "<f4", "shape": list(array.shape), "codec": "qdelta", "eps": eps, **meta}
-    return _pack(h, _shuffle(q.astype("<i2")))
+    q16 = q.astype("<i2")
+    narrow = _narrow(q16, 0, "i1", "<i2")
+    if narrow is None:
+        return _pack(h, _shuffle(q16))
+    return _pack({**h, "width": 1, "wide": narrow[1]}, narrow[0])
 
 
 def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> bytes:
@@ -118,7 +156,14 @@ def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> by
         return encode_f16(a, **meta)
     q = np.rint(np.log2(a.astype(np.float64)) / delta) + 32768   # float64: log2 of large values keeps its digits
     h = {"dtype": "<f4", "shape": list(a.shape), "codec": "logq", "delta": delta, **meta}
-    return _pack(h, _shuffle(np.clip(q, 0, 65535).astype("<u2")))
+    codes = np.clip(q, 0, 65535).astype("<u2")
+    if codes.size:
+        window = np.concatenate([[0], np.cumsum(np.bincount(codes.reshape(-1), minlength=65536))])
+        base = int(np.argmax(window[256:] - window[:-256]))  # the densest 256 steps (the first of equals)
+        narrow = _narrow(codes, base, "u1", "<u2")
+        if narrow is not None:
+            return _pack({**h, "width": 1, "base": base, "wide": narrow[1]}, narrow[0])
+    return _pack(h, _shuffle(codes))
 
 
 def _pinhole(K: np.ndarray) -> bool:
@@ -220,11 +265,28 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None,
         if reference is None:
             raise ValueError("a qdelta tensor decodes only against its reference map (P_i(i))")
         step = step if step is not None and header["eps"] == QDELTA_EPS else qdelta_step(reference, header["eps"])
-        q = np.multiply(_unshuffle(data, off, "<i2", shape), step, dtype=np.float32)  # int16 -> float32 in the loop
+        if header.get("width", 2) == 2:
+            q = np.multiply(_unshuffle(data, off, "<i2", shape), step, dtype=np.float32)  # int -> float32 in the loop
+        else:
+            n = int(np.prod(shape, dtype=np.int64))
+            q = np.multiply(np.frombuffer(data, "i1", count=n, offset=off).reshape(shape), step, dtype=np.float32)
+            if header["wide"]:
+                idx, wide = _wide(data, off, n, header["wide"], "<i2")
+                # the same float32 products as the two-byte path: float32(q) * step of the point's pixel
+                q.reshape(-1)[idx] = wide.astype(np.float32) * step.reshape(-1)[idx // shape[-1]]
         q += reference
         return q, header
     if codec == "rays":
         return _decode_rays(data, off, header), header
     if codec == "logq":
-        return _logq_table(float(header["delta"]))[_unshuffle(data, off, "<u2", shape)], header
+        table = _logq_table(float(header["delta"]))
+        if header.get("width", 2) == 2:
+            return table[_unshuffle(data, off, "<u2", shape)], header
+        n = int(np.prod(shape, dtype=np.int64))
+        base = int(header["base"])
+        out = table[base:base + 256][np.frombuffer(data, "u1", count=n, offset=off).reshape(shape)]
+        if header["wide"]:
+            idx, wide = _wide(data, off, n, header["wide"], "<u2")
+            out.reshape(-1)[idx] = table[wide]
+        return out, header
     raise ValueError(f"unknown longdpm.tensor codec {codec!r}; this file was written by a newer longdpm")

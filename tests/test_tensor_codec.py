@@ -161,6 +161,42 @@ def test_qdelta_needs_its_reference_and_raw_is_unchanged():
     assert np.array_equal(y, x.astype(np.float64)) and h["frame"] == 3
 
 
+@settings(max_examples=60, deadline=None)
+@given(spread=st.sampled_from([0, 1, 3, 100, 127, 128, 200, 5000, 32767]), wide_share=st.sampled_from([0.0, 0.01, 0.1, 0.2]),
+       seed=st.integers(0, 2**31 - 1))
+def test_one_byte_steps_decode_to_the_same_floats_as_two_byte_steps(spread, wide_share, seed):
+    """qdelta / logq steps stored one byte each, with the wide steps as exceptions, decode bit for bit to what the
+    two-byte planes give; more than an eighth of wide steps keep the two-byte planes."""
+    from schemas import tensor
+
+    rng = np.random.default_rng(seed)
+    shape = (23, 29, 3)
+    ref = f16_roundtrip((rng.standard_normal(shape) * 3 + [0, 0, 5]).astype(np.float32))
+    step = tensor.qdelta_step(ref, QDELTA_EPS)
+    q = rng.integers(-2, 3, shape) * (rng.random(shape) < 0.5)
+    wide = rng.random(shape) < wide_share
+    q[wide] = rng.integers(-spread, spread + 1, int(wide.sum()))
+    x = (ref + q * step).astype(np.float32)
+    conf = np.exp2(rng.normal(0.2, 0.05, shape[:2]) + wide[..., 0] * rng.uniform(-1, 1) * spread / 1000)
+    conf = conf.astype(np.float32)
+    one = encode_qdelta(x, ref), tensor.encode_logq(conf)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(tensor, "_narrow", lambda *a: None)   # the two-byte planes of older files
+        two = encode_qdelta(x, ref), tensor.encode_logq(conf)
+    for a, b, reference in zip(one, two, (ref, None)):
+        ha, hb = read_header(a)[0], read_header(b)[0]
+        assert "width" not in hb
+        if ha["codec"] not in ("qdelta", "logq"):
+            assert a == b
+            continue
+        ya, yb = decode_tensor(a, reference)[0], decode_tensor(b, reference)[0]
+        assert ya.dtype == yb.dtype == np.float32 and np.array_equal(ya.view(np.uint32), yb.view(np.uint32))
+        if ha.get("width") == 1:
+            assert ha["wide"] <= ya.size // tensor.NARROW_MAX_WIDE and len(a) < len(b)
+        else:
+            assert a == b
+
+
 class CountingFile(io.FileIO):
     read_bytes = 0
 
@@ -299,3 +335,29 @@ def test_written_maps_read_back_within_their_codecs_bounds(tmp_path, encoding):
         else:
             assert np.all(np.abs(P - points[(i, t)]) <= QDELTA_EPS / 2 * np.linalg.norm(ref, axis=-1)[..., None] + 1e-5)
         assert np.all(np.abs(C / conf[(i, t)] - 1) <= 2 ** (2.0 ** -7 / 2) - 1 + 1e-6)
+
+
+@pytest.mark.parametrize("compression", ["zstd", "none"])
+@pytest.mark.parametrize("per_message", [True, False])
+def test_chunk_payloads_are_the_messages_data(tmp_path, compression, per_message):
+    """The zero-copy payload views equal the mcap library's decoded messages, chunk by chunk, also when a chunk
+    holds schema and channel records and several messages."""
+    from schemas.mcap_io import (McapArtifactWriter, chunk_messages, chunk_payloads, message_chunk_offsets,
+                                 open_reader, read_chunk)
+
+    rng = np.random.default_rng(3)
+    path = tmp_path / "m.mcap"
+    with McapArtifactWriter(path, compression=compression, chunk_per_message=per_message) as w:
+        for j in range(5):
+            w.tensor("/a", rng.standard_normal((4 + j, 3)).astype(np.float32), j, source_frame=j)
+            w.json("/b", {"j": j, "pad": "x" * (j * 100)}, j)
+    with open(path, "rb") as fh:
+        reader = open_reader(fh)
+        offsets = message_chunk_offsets(reader)
+        seen = 0
+        for off in offsets:
+            record = read_chunk(fh, off)
+            got = [bytes(v) for v in chunk_payloads(record)]
+            assert got == [m.data for m in chunk_messages(record)]
+            seen += len(got)
+    assert seen == 10 and len(offsets) == (10 if per_message else 1)

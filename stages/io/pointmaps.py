@@ -24,7 +24,7 @@ from pipeline.errors import ArtifactError
 from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
-from schemas.mcap_io import (McapArtifactWriter, chunk_messages, message_chunk_offsets, open_reader, read_chunk,
+from schemas.mcap_io import (McapArtifactWriter, chunk_payloads, message_chunk_offsets, open_reader, read_chunk,
                              read_metadata)
 from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_rays,
                             encode_tensor, qdelta_step)
@@ -185,8 +185,8 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
 
         def decode(job) -> np.ndarray:
             record, reference, step = job
-            (msg,) = chunk_messages(record)
-            return decode_tensor(msg.data, reference, step)[0]
+            (data,) = chunk_payloads(record)
+            return decode_tensor(data, reference, step)[0]
 
         # the file is read on this thread; zstd and numpy (which release the GIL) decode on DECODE_THREADS
         with ThreadPoolExecutor(DECODE_THREADS) as pool:
