@@ -91,7 +91,7 @@ def write_table(path: str | Path, table: pa.Table) -> None:
 def read_table(path: str | Path, name: str) -> pa.Table:
     """Read and check schema name, version and columns; a clear error otherwise."""
     try:
-        table = pq.read_table(str(path))
+        table = pq.ParquetFile(str(path)).read()  # not pq.read_table: its first call imports pyarrow.dataset, 0.45 s
     except (OSError, pa.ArrowInvalid) as e:
         raise ArtifactError(f"{path} is not a readable Parquet file ({e}); rerun `longdpm run` to rebuild it") from e
     md = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}

@@ -126,9 +126,21 @@ def f16_roundtrip(array: np.ndarray) -> np.ndarray:
 
 
 def qdelta_step(reference: np.ndarray, eps: float) -> np.ndarray:
-    """(H, W, 1) float32 step per pixel: eps * ||R|| (a tiny floor keeps a zero reference decodable)."""
-    norm = np.sqrt(np.einsum("...k,...k->...", reference, reference, dtype=np.float32))
-    return (np.float32(eps) * np.maximum(norm, np.float32(1e-9)))[..., None].astype(np.float32)
+    """(H, W, 3) float32 step per pixel, eps * ||R|| (a tiny floor keeps a zero reference decodable), repeated
+    over each pixel's coordinates: numpy multiplies by a size-1 last axis seven times slower than by a full one."""
+    r = np.asarray(reference, np.float32)
+    cols = r.reshape(-1, r.shape[-1])
+    with np.errstate(over="ignore"):  # column adds, the order einsum took: 4x faster than einsum over 3 values
+        norm = cols[:, 0] * cols[:, 0]
+        for c in range(1, cols.shape[1]):
+            norm += cols[:, c] * cols[:, c]
+    np.sqrt(norm, out=norm)
+    np.maximum(norm, np.float32(1e-9), out=norm)
+    norm *= np.float32(eps)
+    step = np.empty(r.shape, np.float32)
+    for col in step.reshape(-1, r.shape[-1]).T:
+        col[:] = norm
+    return step
 
 
 def encode_qdelta(array: np.ndarray, reference: np.ndarray, eps: float = QDELTA_EPS,
@@ -248,12 +260,14 @@ def read_header(data: bytes) -> tuple[dict[str, Any], int]:
     return json.loads(bytes(data[4 : 4 + n])), 4 + n
 
 
-def decode_tensor(data: bytes, reference: np.ndarray | None = None,
-                  step: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+def decode_tensor(data: bytes, reference: np.ndarray | None = None, step: np.ndarray | None = None,
+                  out: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """Inverse of the encoders; returns ``(array, header)``. ``raw`` arrays are read-only views.
 
     A ``qdelta`` map needs its decoded ``reference``; without one, a ValueError says so. ``step`` may pass
-    ``qdelta_step(reference, QDELTA_EPS)`` when several maps share a reference."""
+    ``qdelta_step(reference, QDELTA_EPS)`` when several maps share a reference. ``out``, a float32 array of the
+    decoded shape, receives a ``qdelta`` or ``logq`` array (a reader that decodes many maps of one size reuses
+    its memory instead of faulting in fresh pages for each); the other codecs ignore it."""
     header, off = read_header(data)
     codec = header.get("codec", "raw")
     shape = header["shape"]
@@ -265,15 +279,15 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None,
         if reference is None:
             raise ValueError("a qdelta tensor decodes only against its reference map (P_i(i))")
         step = step if step is not None and header["eps"] == QDELTA_EPS else qdelta_step(reference, header["eps"])
-        if header.get("width", 2) == 2:
-            q = np.multiply(_unshuffle(data, off, "<i2", shape), step, dtype=np.float32)  # int -> float32 in the loop
-        else:
-            n = int(np.prod(shape, dtype=np.int64))
-            q = np.multiply(np.frombuffer(data, "i1", count=n, offset=off).reshape(shape), step, dtype=np.float32)
-            if header["wide"]:
-                idx, wide = _wide(data, off, n, header["wide"], "<i2")
-                # the same float32 products as the two-byte path: float32(q) * step of the point's pixel
-                q.reshape(-1)[idx] = wide.astype(np.float32) * step.reshape(-1)[idx // shape[-1]]
+        n = int(np.prod(shape, dtype=np.int64))
+        one_byte = header.get("width", 2) == 1
+        steps = (np.frombuffer(data, "i1", count=n, offset=off).reshape(shape) if one_byte
+                 else _unshuffle(data, off, "<i2", shape))
+        q = np.multiply(steps, step, out=out, dtype=np.float32)  # int -> float32 in the loop
+        if one_byte and header["wide"]:
+            idx, wide = _wide(data, off, n, header["wide"], "<i2")
+            # the same float32 products as the two-byte path: float32(q) * step of the point's pixel
+            q.reshape(-1)[idx] = wide.astype(np.float32) * step.reshape(-1)[idx]
         q += reference
         return q, header
     if codec == "rays":
@@ -281,12 +295,13 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None,
     if codec == "logq":
         table = _logq_table(float(header["delta"]))
         if header.get("width", 2) == 2:
-            return table[_unshuffle(data, off, "<u2", shape)], header
+            return np.take(table, _unshuffle(data, off, "<u2", shape), out=out, mode="clip"), header
         n = int(np.prod(shape, dtype=np.int64))
         base = int(header["base"])
-        out = table[base:base + 256][np.frombuffer(data, "u1", count=n, offset=off).reshape(shape)]
+        c = np.take(table[base:base + 256], np.frombuffer(data, "u1", count=n, offset=off).reshape(shape), out=out,
+                    mode="clip")  # every step is in the table: "clip" only skips the bounds check
         if header["wide"]:
             idx, wide = _wide(data, off, n, header["wide"], "<u2")
-            out.reshape(-1)[idx] = table[wide]
-        return out, header
+            c.reshape(-1)[idx] = table[wide]
+        return c, header
     raise ValueError(f"unknown longdpm.tensor codec {codec!r}; this file was written by a newer longdpm")

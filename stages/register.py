@@ -16,7 +16,7 @@ from schemas.frames import chunk_frame
 from schemas.mcap_io import McapArtifactWriter
 from schemas.pairs import overlap
 from schemas.tables import make_table, write_table
-from stages.geometry.overlap_registration import OverlapEvidence, PairRegistration, RegistrationParams, register_pair
+from stages.geometry.overlap_registration import PairRegistration, RegistrationParams, register_tracks, summarise_track
 from stages.geometry.sim3 import Sim3
 from stages.io.transforms import read_sim3s
 
@@ -50,38 +50,45 @@ class RegisterStage(Stage):
                "overlay": ArtifactSpec("overlap.mcap", "mcap", "static anchors / dynamic supports (Foxglove)")}
 
     def run(self, ctx: StageContext) -> dict:
-        from stages.io.pointmaps import read_cameras, read_pointmaps
-        from stages.io.chunks import chunk_ranges
+        from concurrent.futures import ThreadPoolExecutor
 
+        from stages.io.chunks import chunk_ranges
+        from stages.io.pointmaps import DECODE_THREADS, read_cameras, read_rows
+
+        p: RegistrationParams = ctx.params
         times, _, ranges = chunk_ranges(ctx)
         a, b = ctx.index, ctx.index + 1
         lo, hi = overlap(ranges[a], ranges[b])
         shared = list(range(lo, hi + 1))
-        wanted = {(tau, t) for tau in shared for t in shared}
-        cams, maps = {}, {}
-        for c in (a, b):
-            unit = f"chunk-{c:05d}"
-            frames, _, T, _ = read_cameras(ctx.input("predict", unit, "cameras.parquet"))
-            row = {int(f): j for j, f in enumerate(frames)}
-            cams[c] = T[[row[f] for f in shared]]
-            maps[c] = read_pointmaps(ctx.input("predict", unit, "pointmaps.mcap"), wanted)
-        ev = OverlapEvidence(frames=shared, maps_a=maps[a], maps_b=maps[b], T_a_cam=cams[a], T_b_cam=cams[b])
-        r = register_pair(ev, ctx.params)
+        # only the static methods test the tracks over the overlap times; the others use each P_tau(tau) alone
+        static = p.method in ("static", "static-irls")
+        rows = {tau: shared if static else [tau] for tau in shared}
+        cams, pending = {}, {}
+        with ThreadPoolExecutor(DECODE_THREADS) as pool:
+            for c in (a, b):  # both chunks' rows are decoded and summarised on the pool while the files are read
+                unit = f"chunk-{c:05d}"
+                frames, _, T, _ = read_cameras(ctx.input("predict", unit, "cameras.parquet"))
+                row = {int(f): j for j, f in enumerate(frames)}
+                cams[c] = T[[row[f] for f in shared]]
+                pending[c] = read_rows(ctx.input("predict", unit, "pointmaps.mcap"), rows,
+                                       lambda maps, tau: summarise_track(maps, tau, list(maps)), pool)
+            tracks = {c: [pending[c][tau].result() for tau in shared] for c in (a, b)}
+        r = register_tracks(shared, tracks[a], tracks[b], cams[a], cams[b], p)
         write_table(ctx.out / "pair.parquet", make_table("pair_transforms", pair_row(ctx.index, a, b, len(shared), r)))
-        self._write_overlay(ctx, maps[a][(lo, lo)][0], r, a, int(times[lo]))
+        self._write_overlay(ctx, tracks[a][0].points, r, a, int(times[lo]))
         return {"method": r.method, "fallback_level": r.fallback_level, "fallback_reason": r.fallback_reason,
                 "n_anchors": r.n_anchors, "n_supports": r.n_supports, "scale": r.S_a_b.scale}
 
     def _write_overlay(self, ctx: StageContext, points_a: np.ndarray, r: PairRegistration, a: int, lt: int) -> None:
         from stages.io.pointmaps import preview_indices
 
-        rgb = np.where(r.anchor_mask[..., None], ANCHOR_RGB, np.where(r.support_mask[..., None], SUPPORT_RGB,
-                                                                       OTHER_RGB)).reshape(-1, 3)
         # A regular grid, as the other previews: the full overlap at 518x518 was 4 MB per pair to inspect.
         idx = preview_indices(*points_a.shape[:2], OVERLAY_POINTS)
+        anchor, support = r.anchor_mask.reshape(-1)[idx, None], r.support_mask.reshape(-1)[idx, None]
+        rgb = np.where(anchor, ANCHOR_RGB, np.where(support, SUPPORT_RGB, OTHER_RGB)).astype(np.uint8)
         with McapArtifactWriter(ctx.out / "overlap.mcap", provenance=ctx.provenance(self.name)) as w:
             w.protobuf(topics.REGISTER_OVERLAP_CLOUD,
-                       fx.point_cloud(points_a.reshape(-1, 3)[idx], rgb[idx].astype(np.uint8), chunk_frame(a), lt), lt)
+                       fx.point_cloud(points_a.reshape(-1, 3)[idx], rgb, chunk_frame(a), lt), lt)
             w.json(topics.REGISTER_PAIR, {"pair": ctx.index, "method": r.method, "fallback_level": r.fallback_level,
                                           "fallback_reason": r.fallback_reason, "n_anchors": r.n_anchors,
                                           "n_supports": r.n_supports, "scale": r.S_a_b.scale}, lt)

@@ -138,15 +138,15 @@ def test_rigidity_mask_is_the_exact_pairwise_diameter(O):
     scale = rng.uniform(0.0, 0.2, (H, W, 1)).astype(np.float32)  # many pixels near the threshold
     track = [base + scale * rng.normal(size=(H, W, 3)).astype(np.float32) for _ in range(O)]
     thr = 0.15
-    for own in range(O):
-        got = rigidity_mask(track, own, thr)
-        diam = np.zeros((H, W))
-        for i, j in itertools.combinations(range(O), 2):
-            diam = np.maximum(diam, np.linalg.norm(track[i].astype(np.float64) - track[j], axis=-1))
-        want = diam < thr
-        near = np.abs(diam - thr) < 1e-5  # float32 rounding at the boundary
-        assert np.array_equal(got[~near], want[~near])
-        assert 0 < want.sum() < want.size
+    got = rigidity_mask(track, thr)
+    diam = np.zeros((H, W))
+    for i, j in itertools.combinations(range(O), 2):
+        diam = np.maximum(diam, np.linalg.norm(track[i].astype(np.float64) - track[j], axis=-1))
+    want = diam < thr
+    near = np.abs(diam - thr) < 1e-5  # float32 rounding at the boundary
+    assert np.array_equal(got[~near], want[~near])
+    assert 0 < want.sum() < want.size
+    assert np.array_equal(got, rigidity_mask(track[::-1], thr))  # the diameter does not depend on the order
 
 
 def test_confidence_gate_is_scale_free_and_handles_uninformative_confidence():

@@ -9,6 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from pipeline.errors import ArtifactError
+
 from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_qdelta, encode_tensor, f16_roundtrip,
                             read_header)
 
@@ -197,6 +199,22 @@ def test_one_byte_steps_decode_to_the_same_floats_as_two_byte_steps(spread, wide
             assert a == b
 
 
+@settings(max_examples=40, deadline=None)
+@given(scale=st.sampled_from([0.0, 1e-20, 1e-6, 1.0, 40.0, 1e4, 1e19]), seed=st.integers(0, 2**31 - 1))
+def test_qdelta_steps_are_bitwise_those_older_files_were_written_with(scale, seed):
+    """A qdelta map decodes against steps computed by the reader: they must be the writer's to the bit, and
+    earlier versions computed them with einsum."""
+    from schemas.tensor import qdelta_step
+
+    rng = np.random.default_rng(seed)
+    ref = (rng.standard_normal((19, 23, 3)) * scale * np.exp(rng.normal(0, 3, (19, 23, 1)))).astype(np.float32)
+    with np.errstate(over="ignore"):
+        norm = np.sqrt(np.einsum("...k,...k->...", ref, ref, dtype=np.float32))
+        want = np.repeat((np.float32(QDELTA_EPS) * np.maximum(norm, np.float32(1e-9)))[..., None], 3, axis=-1)
+    got = qdelta_step(ref, QDELTA_EPS)
+    assert got.dtype == np.float32 and np.array_equal(got.view(np.uint32), want.astype(np.float32).view(np.uint32))
+
+
 class CountingFile(io.FileIO):
     read_bytes = 0
 
@@ -335,6 +353,30 @@ def test_written_maps_read_back_within_their_codecs_bounds(tmp_path, encoding):
         else:
             assert np.all(np.abs(P - points[(i, t)]) <= QDELTA_EPS / 2 * np.linalg.norm(ref, axis=-1)[..., None] + 1e-5)
         assert np.all(np.abs(C / conf[(i, t)] - 1) <= 2 ** (2.0 ** -7 / 2) - 1 + 1e-6)
+    # read_rows, the row-at-a-time reader, gives the same arrays bit for bit; the maps of t != i live in reused
+    # buffers, so a reduce that keeps copies sees every row right, and P_i(i), C_i(i) are never buffers
+    from concurrent.futures import ThreadPoolExecutor
+
+    from stages.io.pointmaps import read_rows
+
+    kept: dict = {}
+
+    def keep(row, i):
+        for t, (P, C) in row.items():
+            kept[(i, t)] = (P.copy(), C.copy())
+        return row[i]
+
+    with ThreadPoolExecutor(2) as pool:
+        futures = read_rows(tmp_path / "p.mcap", {i: list(range(S))[::-1] for i in range(S)}, keep, pool)
+        own = {i: f.result() for i, f in futures.items()}
+    assert sorted(kept) == pairs
+    for key, (P, C) in got.items():
+        assert np.array_equal(kept[key][0], P) and np.array_equal(kept[key][1], C)
+    for i, (P, C) in own.items():
+        assert np.array_equal(P, got[(i, i)][0]) and np.array_equal(C, got[(i, i)][1])
+    with pytest.raises(ArtifactError, match="no points P_0"):
+        with ThreadPoolExecutor(1) as pool:
+            read_rows(tmp_path / "p.mcap", {0: [0, 7]}, keep, pool)
 
 
 @pytest.mark.parametrize("compression", ["zstd", "none"])

@@ -79,10 +79,12 @@ chosen on the tuning seeds 100-102 of odyssey (static-irls ATE 0.058 -> 0.048 fo
 share; base-window 0.046), never on the reported seeds 0-2; ``max_points = 1e5``
 keeps the statistical error of a fit far below the predictor's (~1e-4 relative) at ~5 ms per Umeyama.
 
-Speed: the rigidity test is exact but cheap: per (chunk, tau) it computes the radius ``r = max_t ||P(t) - P(tau)||``
-(|Omega| - 1 differences); ``r >= g`` proves motion, ``2 r < g`` proves rigidity (triangle inequality) and only the
-rare pixels in between get the full pairwise diameter. Fits use at most ``max_points`` correspondences, picked
-deterministically (evenly spaced in (tau, row, column) order).
+What registration uses of a chunk's maps is, per source frame tau, a :class:`TrackSummary`: P_tau(tau), its
+confidence, the squared diameter ``max_{t, t'} ||P_tau(t) - P_tau(t')||^2`` of the track and its mean confidence.
+Neither statistic depends on a threshold, so the register stage takes them on its decode threads while it reads a
+chunk, one source frame at a time, and drops the other times' maps (:func:`summarise_track`);
+:func:`register_pair` takes the same summaries of the full maps of :class:`OverlapEvidence`. Fits use at most
+``max_points`` correspondences, picked deterministically (evenly spaced in (tau, row, column) order).
 """
 
 from __future__ import annotations
@@ -98,8 +100,8 @@ from stages.geometry.pose_chain import shared_camera_translation, sim3_from_shar
 from stages.geometry.sim3 import Sim3, irls_sim3, umeyama_sim3
 from stages.geometry.vectors import sq_norms
 
-__all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "register_pair", "rigidity_mask",
-           "confidence_gate"]
+__all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "TrackSummary", "register_pair",
+           "register_tracks", "summarise_track", "track_diameter_sq", "rigidity_mask", "confidence_gate"]
 
 Method = Literal["base-window", "all-pixels", "all-pixels-irls", "static", "static-irls"]
 
@@ -168,6 +170,20 @@ class OverlapEvidence:
 
 
 @dataclass(frozen=True)
+class TrackSummary:
+    """What registration uses of one source frame tau's maps in one chunk (:func:`summarise_track`)."""
+
+    points: np.ndarray
+    """P_tau(tau) (H, W, 3) float32 in the chunk's frame."""
+    confidence: np.ndarray
+    """c_tau(tau) (H, W) float32."""
+    diameter_sq: np.ndarray
+    """(H, W) float32 ``max_{t, t'} ||P_tau(t) - P_tau(t')||^2`` over the overlap times (eq. 1 rigidity)."""
+    mean_confidence: np.ndarray
+    """(H, W) float32 ``mean_t c_tau(t)`` over the overlap times (eq. 1 confidence)."""
+
+
+@dataclass(frozen=True)
 class PairRegistration:
     """The registration of one pair and the evidence behind it."""
 
@@ -220,16 +236,21 @@ def _median(x: np.ndarray, overwrite: bool = False) -> float:
     return 0.5 * (float(p[:k].max()) + hi)
 
 
-def _validate(ev: OverlapEvidence) -> tuple[list[int], int, int]:
-    frames = [int(f) for f in ev.frames]
+def _validate_frames(frames_in, T_a_cam, T_b_cam) -> list[int]:
+    frames = [int(f) for f in frames_in]
     if not frames:
         raise ValueError("register_pair: the overlap has no frames")
     if frames != sorted(set(frames)):
         raise ValueError(f"register_pair: overlap frames must be sorted and unique, got {frames}")
     O = len(frames)
-    for name, T in (("T_a_cam", ev.T_a_cam), ("T_b_cam", ev.T_b_cam)):
+    for name, T in (("T_a_cam", T_a_cam), ("T_b_cam", T_b_cam)):
         if np.shape(T) != (O, 4, 4):
             raise ValueError(f"register_pair: {name} has shape {np.shape(T)}, expected ({O}, 4, 4)")
+    return frames
+
+
+def _validate(ev: OverlapEvidence) -> list[int]:
+    frames = _validate_frames(ev.frames, ev.T_a_cam, ev.T_b_cam)
     p0, _ = ev.maps_a.get((frames[0], frames[0]), (None, None))
     if p0 is None:
         raise ValueError(f"register_pair: chunk a has no map P_{frames[0]}({frames[0]})")
@@ -245,7 +266,22 @@ def _validate(ev: OverlapEvidence) -> tuple[list[int], int, int]:
                 if p.shape != (H, W, 3) or c.shape != (H, W):
                     raise ValueError(f"register_pair: chunk {chunk} P_{tau}({t}) has shape {p.shape} / conf "
                                      f"{c.shape}, expected ({H}, {W}, 3) / ({H}, {W})")
-    return frames, H, W
+    return frames
+
+
+def _validate_tracks(frames: list[int], tracks_a: list[TrackSummary], tracks_b: list[TrackSummary]
+                     ) -> tuple[int, int]:
+    if len(tracks_a) != len(frames) or len(tracks_b) != len(frames):
+        raise ValueError(f"register_pair: {len(tracks_a)} / {len(tracks_b)} track summaries for {len(frames)} "
+                         "overlap frames")
+    H, W = (int(n) for n in tracks_a[0].points.shape[:2])
+    for chunk, tracks in (("a", tracks_a), ("b", tracks_b)):
+        for tau, tr in zip(frames, tracks):
+            shapes = (tr.points.shape, tr.confidence.shape, tr.diameter_sq.shape, tr.mean_confidence.shape)
+            if shapes != ((H, W, 3), (H, W), (H, W), (H, W)):
+                raise ValueError(f"register_pair: chunk {chunk} frame {tau}'s track summary has shapes {shapes}, "
+                                 f"expected ({H}, {W}, 3) for the points and ({H}, {W}) for the rest")
+    return H, W
 
 
 def _as_f32(a: np.ndarray) -> np.ndarray:
@@ -292,41 +328,30 @@ def _apply(S: Sim3, x: np.ndarray) -> np.ndarray:
     return x[:, 0:1] * A[:, 0] + x[:, 1:2] * A[:, 1] + x[:, 2:3] * A[:, 2] + S.t
 
 
-def rigidity_mask(track: list[np.ndarray], own: int, threshold: float) -> np.ndarray:
-    """Eq. 1 rigidity of one source frame: True where ``max_{t, t'} ||P(t) - P(t')|| < threshold``.
-
-    ``track``: the maps P_tau(t) (H, W, 3) of one source frame tau for every overlap time t; ``own``: the index of
-    t = tau in it. Exact: the radius ``r = max_t ||P(t) - P(own)||`` bounds the diameter D by ``r <= D <= 2 r``, so
-    only pixels with ``r < threshold <= 2 r`` need the full pairwise maximum. Returns (H, W) bool.
-    """
+def track_diameter_sq(track: list[np.ndarray]) -> np.ndarray:
+    """Eq. 1's rigidity statistic of one source frame tau: (H, W) float32 ``max_{t, t'} ||P(t) - P(t')||^2`` over
+    ``track``, its maps P_tau(t) (H, W, 3) at every overlap time (zeros for a single time)."""
     H, W = track[0].shape[:2]
-    g2 = np.float32(threshold) ** 2
-    if len(track) < 2:
-        return np.ones((H, W), bool)
-    base = track[own]
-    r2 = np.zeros(H * W, np.float32)
-    buf = np.empty_like(base)  # one scratch buffer: fresh multi-MB temporaries cost page faults every time
-    for j, p in enumerate(track):
-        if j != own:
-            np.maximum(r2, sq_norms(np.subtract(p, base, out=buf)), out=r2)
-    if len(track) == 2:
-        return (r2 < g2).reshape(H, W)  # the radius is the diameter
-    static = 4.0 * r2 < g2
-    amb = np.flatnonzero(~static & (r2 < g2))
-    if amb.size:
-        # many ambiguous pixels (noisy maps: a fifth of them on the oracle at 518x518): whole-map differences
-        # in the scratch buffer beat gathering their rows (6.6 against 12.3 ms per source frame there)
-        whole = amb.size > r2.size // 8
-        rows = track if whole else [p.reshape(-1, 3)[amb] for p in track]
-        d2 = np.zeros(r2.size if whole else amb.size, np.float32)
-        for i in range(len(track)):
-            for j in range(i + 1, len(track)):
-                if own in (i, j):
-                    continue  # already in r2
-                diff = np.subtract(rows[i], rows[j], out=buf) if whole else rows[i] - rows[j]
-                np.maximum(d2, sq_norms(diff), out=d2)
-        static[amb] = np.maximum(d2[amb] if whole else d2, r2[amb]) < g2
-    return static.reshape(H, W)
+    d2 = np.zeros(H * W, np.float32)
+    # scratch reused across the pairs: fresh multi-MB temporaries cost page faults
+    buf, norms = np.empty((H, W, 3), np.float32), np.empty(H * W, np.float32)
+    for i in range(len(track)):
+        for j in range(i + 1, len(track)):
+            np.maximum(d2, sq_norms(np.subtract(track[i], track[j], out=buf), out=norms), out=d2)
+    return d2.reshape(H, W)
+
+
+def rigidity_mask(track: list[np.ndarray], threshold: float) -> np.ndarray:
+    """Eq. 1 rigidity of one source frame: (H, W) True where ``max_{t, t'} ||P(t) - P(t')|| < threshold``."""
+    return track_diameter_sq(track) < np.float32(threshold) ** 2
+
+
+def summarise_track(row: dict[int, tuple[np.ndarray, np.ndarray]], tau: int, frames: list[int]) -> TrackSummary:
+    """The :class:`TrackSummary` of source frame ``tau`` from ``row``: t -> (P_tau(t) (H, W, 3), c_tau(t) (H, W))
+    for every t in ``frames`` (the overlap times, tau among them)."""
+    points = [_as_f32(row[t][0]) for t in frames]
+    mean_conf = sum(_as_f32(row[t][1]) for t in frames) / np.float32(len(frames))
+    return TrackSummary(_as_f32(row[tau][0]), _as_f32(row[tau][1]), track_diameter_sq(points), mean_conf)
 
 
 def confidence_gate(cbar: np.ndarray, gamma_c: float) -> tuple[np.ndarray, bool]:
@@ -426,13 +451,25 @@ def _blend_camera_translation(S: Sim3, T_a: np.ndarray, T_b: np.ndarray, share: 
 # ------------------------------------------------------------------------------------------------ main
 def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegistration:
     """``S_a_b`` for one adjacent chunk pair from its overlap evidence (see the module docstring)."""
+    frames = _validate(ev)
+    tracks = [[summarise_track({t: maps[(tau, t)] for t in frames}, tau, frames) for tau in frames]
+              for maps in (ev.maps_a, ev.maps_b)]
+    return register_tracks(frames, tracks[0], tracks[1], ev.T_a_cam, ev.T_b_cam, params)
+
+
+def register_tracks(frames: list[int], tracks_a: list[TrackSummary], tracks_b: list[TrackSummary],
+                    T_a_cam: np.ndarray, T_b_cam: np.ndarray, params: RegistrationParams) -> PairRegistration:
+    """:func:`register_pair` from the two chunks' track summaries of the overlap frames ``frames`` (in order) and
+    their (|Omega|, 4, 4) camera-to-chunk poses. The non-static methods use only the summaries' P_tau(tau) and
+    c_tau(tau)."""
     p = params
-    frames, H, W = _validate(ev)
+    frames = _validate_frames(frames, T_a_cam, T_b_cam)
+    H, W = _validate_tracks(frames, tracks_a, tracks_b)
     O, N = len(frames), H * W
-    own_a = [_as_f32(ev.maps_a[(f, f)][0]).reshape(N, 3) for f in frames]
-    own_b = [_as_f32(ev.maps_b[(f, f)][0]).reshape(N, 3) for f in frames]
-    T_a = np.asarray(ev.T_a_cam, dtype=np.float64)
-    T_b = np.asarray(ev.T_b_cam, dtype=np.float64)
+    own_a = [_as_f32(tr.points).reshape(N, 3) for tr in tracks_a]
+    own_b = [_as_f32(tr.points).reshape(N, 3) for tr in tracks_b]
+    T_a = np.asarray(T_a_cam, dtype=np.float64)
+    T_b = np.asarray(T_b_cam, dtype=np.float64)
     med_a, med_b, s_depth = _median_depths(own_a, own_b, T_a, T_b)
     S_bw = sim3_from_shared_cameras(T_a, T_b, s_depth)
     if not S_bw.is_finite():  # cannot happen for finite rigid poses; never return NaN anyway
@@ -446,12 +483,12 @@ def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegist
         sub = _subsample(all_idx, p.max_points)
         return _gather(own_b, sub, N), _gather(own_a, sub, N)
 
-    def own_conf(maps: dict, idx: np.ndarray) -> np.ndarray:
-        return _gather([_as_f32(maps[(f, f)][1]).reshape(N) for f in frames], idx, N).astype(np.float64)
+    def own_conf(tracks: list[TrackSummary], idx: np.ndarray) -> np.ndarray:
+        return _gather([_as_f32(tr.confidence).reshape(N) for tr in tracks], idx, N).astype(np.float64)
 
     def weighted_pairs(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sub = _subsample(idx, p.max_points)
-        w = np.sqrt(own_conf(ev.maps_a, sub) * own_conf(ev.maps_b, sub))
+        w = np.sqrt(own_conf(tracks_a, sub) * own_conf(tracks_b, sub))
         return _gather(own_b, sub, N), _gather(own_a, sub, N), w
 
     fit: _Fit | None = None
@@ -468,8 +505,8 @@ def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegist
         reasons.append(f"all-pixels: unweighted Umeyama on all {O * N} overlap pixels of {O} frame(s), no "
                        "confidence gate")
     elif p.method == "all-pixels-irls":
-        ca = np.stack([_as_f32(ev.maps_a[(f, f)][1]) for f in frames]).reshape(-1)
-        cb = np.stack([_as_f32(ev.maps_b[(f, f)][1]) for f in frames]).reshape(-1)
+        ca = np.stack([_as_f32(tr.confidence) for tr in tracks_a]).reshape(-1)
+        cb = np.stack([_as_f32(tr.confidence) for tr in tracks_b]).reshape(-1)
         thr = VGGT_LONG_CONF_FACTOR * min(_median(ca), _median(cb))
         idx = np.flatnonzero((ca > thr) & (cb > thr))
         src, dst, w = weighted_pairs(idx)
@@ -482,8 +519,8 @@ def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegist
     else:  # static, static-irls
         irls = ({"kernel": p.irls_kernel, "delta_rel": p.irls_delta_rel, "iterations": p.irls_iterations}
                 if p.method == "static-irls" else None)
-        cbar_a = np.stack([sum(_as_f32(ev.maps_a[(tau, t)][1]) for t in frames) for tau in frames]) / np.float32(O)
-        cbar_b = np.stack([sum(_as_f32(ev.maps_b[(tau, t)][1]) for t in frames) for tau in frames]) / np.float32(O)
+        cbar_a = np.stack([tr.mean_confidence for tr in tracks_a])
+        cbar_b = np.stack([tr.mean_confidence for tr in tracks_b])
         ok_a, inf_a = confidence_gate(cbar_a, p.gamma_c)
         ok_b, inf_b = confidence_gate(cbar_b, p.gamma_c)
         confident = ok_a & ok_b
@@ -497,12 +534,11 @@ def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegist
             level1_reason = (f"single overlap frame {frames[0]}: no rigidity evidence (eq. 1 needs >= 2 shared "
                              "frames)")
         else:
+            g2a, g2b = np.float32(p.gamma_stat * med_a) ** 2, np.float32(p.gamma_stat * med_b) ** 2
             rigid = np.empty((O, H, W), bool)
-            for j, tau in enumerate(frames):
-                track_a = [_as_f32(ev.maps_a[(tau, t)][0]) for t in frames]
-                track_b = [_as_f32(ev.maps_b[(tau, t)][0]) for t in frames]
-                rigid[j] = rigidity_mask(track_a, j, p.gamma_stat * med_a)
-                rigid[j] &= rigidity_mask(track_b, j, p.gamma_stat * med_b)
+            for j, (tr_a, tr_b) in enumerate(zip(tracks_a, tracks_b)):
+                np.less(tr_a.diameter_sq, g2a, out=rigid[j])
+                rigid[j] &= tr_b.diameter_sq < g2b
             anchors = confident & rigid
             supports = confident & ~rigid
             n_anchors, n_supports = int(anchors.sum()), int(supports.sum())

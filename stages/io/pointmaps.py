@@ -12,9 +12,10 @@ maps decompresses those k (plus the P_i(i) references of the qdelta ones) and no
 from __future__ import annotations
 
 import json
+import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -196,6 +197,66 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
             decoded = dict(zip(tasks, _ordered_map(pool, decode, jobs(tasks, refs, steps))))
         return {(i, t): (refs[i] if i == t else decoded[(i, t, "points")], decoded[(i, t, "confidence")])
                 for i, t in keys}
+
+
+_SCRATCH = threading.local()
+
+
+def _buffers(n: int, shape: tuple[int, ...]) -> list[np.ndarray]:
+    """``n`` float32 arrays of ``shape`` owned by this thread, reused by its next call with that shape (fresh
+    multi-MB arrays cost a page fault per 4 kB: a third of register's CPU at 518x518)."""
+    bufs = _SCRATCH.__dict__.setdefault("bufs", {})
+    have = bufs.get(tuple(shape), [])
+    if len(have) < n:
+        if len(bufs) >= 4:  # another image size: the old buffers go
+            bufs.clear()
+        have = bufs[tuple(shape)] = have + [np.empty(shape, np.float32) for _ in range(n - len(have))]
+    return have[:n]
+
+
+def read_rows(path: Path, rows: dict[int, list[int]], reduce: Callable[[dict, int], object],
+              pool: ThreadPoolExecutor) -> dict[int, Future]:
+    """Source frame i -> a future of ``reduce({t: (P_i(t), C_i(t))}, i)`` for t in ``rows[i]`` (i among them),
+    computed on ``pool`` as soon as that row is decoded; the file is read on this thread. A row's maps live only
+    while it is reduced, so a caller that keeps what ``reduce`` returns holds a few rows at a time, not a chunk:
+    the maps of t != i are decoded into buffers the pool's thread reuses for its next row, so ``reduce`` must
+    not keep them (P_i(i) and C_i(i) are its own)."""
+    with open(path, "rb") as fh:
+        reader = open_reader(fh)
+        offsets = message_chunk_offsets(reader)
+        where = {(kind, i, t): n for kind, i, t, _lt, n in read_index(reader, path)}
+
+        def record(kind: str, i: int, t: int):
+            n = where.get((kind, i, t))
+            if n is None:
+                raise ArtifactError(f"{path} has no {kind} P_{i}({t}); rerun `longdpm run` to recompute predict")
+            return read_chunk(fh, offsets[n])
+
+        def job(i: int, targets: list[int], points: list, conf: list):
+            def decode(rec, reference=None, step=None, out=None):
+                (data,) = chunk_payloads(rec)
+                return decode_tensor(data, reference, step, out)[0]
+
+            ref = decode(points[targets.index(i)])
+            step = qdelta_step(ref, QDELTA_EPS) if len(targets) > 1 else None
+            pool_p, pool_c = _buffers(len(targets) - 1, ref.shape), _buffers(len(targets) - 1, ref.shape[:2])
+            row, j = {}, 0
+            for t, pr, cr in zip(targets, points, conf):
+                if t == i:
+                    row[t] = ref, decode(cr)
+                else:
+                    row[t] = decode(pr, ref, step, pool_p[j]), decode(cr, out=pool_c[j])
+                    j += 1
+            return reduce(row, i)
+
+        futures = {}
+        for i, targets in rows.items():
+            if i not in targets:
+                raise ValueError(f"read_rows: row {i} must include its own time (its qdelta reference)")
+            points = [record("points", i, t) for t in targets]
+            conf = [record("confidence", i, t) for t in targets]
+            futures[i] = pool.submit(job, i, list(targets), points, conf)
+        return futures
 
 
 def read_cameras(table_path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
