@@ -147,6 +147,66 @@ def message_chunk_offsets(reader) -> list[int]:
             if ci.message_index_offsets]
 
 
+_MAGIC = b"\x89MCAP0\r\n"
+_FOOTER = 1 + 8 + 20  # opcode, record length, summary start, summary offset start, summary crc
+
+
+def summary_offsets(fh) -> tuple[list[int], dict[str, tuple[int, int]]] | None:
+    """(file offsets of the chunks that hold messages, in write order; metadata name -> (offset, length)) from
+    the summary section alone, parsed with struct: what :func:`message_chunk_offsets` and :func:`read_metadata`
+    take from the mcap reader, whose field-by-field parse of a few hundred chunk indexes cost 8 ms per file.
+    None when the file has no footer or summary (then use the reader)."""
+    fh.seek(0, 2)
+    size = fh.tell()
+    if size < 2 * len(_MAGIC) + _FOOTER:
+        return None
+    fh.seek(size - len(_MAGIC) - _FOOTER)
+    tail = fh.read(_FOOTER + len(_MAGIC))
+    if tail[-len(_MAGIC):] != _MAGIC or tail[0] != 0x02:
+        return None
+    summary_start, offset_start = struct.unpack_from("<QQ", tail, 9)
+    end = offset_start or size - len(_MAGIC) - _FOOTER
+    if not 0 < summary_start <= end:
+        return None
+    fh.seek(summary_start)
+    data = memoryview(fh.read(end - summary_start))
+    chunks, metadata, pos = [], {}, 0
+    while pos + 9 <= len(data):
+        opcode, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
+        body = pos + 9
+        if opcode == 0x08:  # chunk index: start/end time, chunk start offset, length, message index offsets map
+            start, n_bytes = struct.unpack_from("<Q", data, body + 16)[0], struct.unpack_from("<I", data, body + 32)[0]
+            if n_bytes:
+                chunks.append(start)
+        elif opcode == 0x0D:  # metadata index: offset, length, name
+            offset, rec_len, n = struct.unpack_from("<QQI", data, body)
+            metadata[bytes(data[body + 20:body + 20 + n]).decode()] = (offset, rec_len)
+        pos = body + length
+    return sorted(chunks), metadata
+
+
+def metadata_at(fh, offset: int) -> dict[str, str]:
+    """The key-value map of the Metadata record at ``offset`` (from :func:`summary_offsets`)."""
+    fh.seek(offset)
+    head = fh.read(9)
+    if head[0] != 0x0C:
+        raise ValueError(f"no metadata record at offset {offset}")
+    data = memoryview(fh.read(struct.unpack_from("<Q", head, 1)[0]))
+    (n,) = struct.unpack_from("<I", data, 0)
+    pos = 4 + n  # the name
+    (map_len,) = struct.unpack_from("<I", data, pos)
+    pos += 4
+    out, end = {}, pos + map_len
+    while pos < end:
+        (k,) = struct.unpack_from("<I", data, pos)
+        key = bytes(data[pos + 4:pos + 4 + k]).decode()
+        pos += 4 + k
+        (v,) = struct.unpack_from("<I", data, pos)
+        out[key] = bytes(data[pos + 4:pos + 4 + v]).decode()
+        pos += 4 + v
+    return out
+
+
 def read_chunk(fh, offset: int):
     """The Chunk record that starts at ``offset``, still compressed (the file read alone)."""
     from mcap.data_stream import ReadDataStream

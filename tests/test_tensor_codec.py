@@ -385,17 +385,24 @@ def test_chunk_payloads_are_the_messages_data(tmp_path, compression, per_message
     """The zero-copy payload views equal the mcap library's decoded messages, chunk by chunk, also when a chunk
     holds schema and channel records and several messages."""
     from schemas.mcap_io import (McapArtifactWriter, chunk_messages, chunk_payloads, message_chunk_offsets,
-                                 open_reader, read_chunk)
+                                 metadata_at, open_reader, read_chunk, summary_offsets)
 
     rng = np.random.default_rng(3)
     path = tmp_path / "m.mcap"
-    with McapArtifactWriter(path, compression=compression, chunk_per_message=per_message) as w:
+    with McapArtifactWriter(path, provenance={"stage": "x"}, compression=compression,
+                            chunk_per_message=per_message) as w:
+        w.metadata("longdpm.other", {"k": "v" * 300, "": "é"})
         for j in range(5):
             w.tensor("/a", rng.standard_normal((4 + j, 3)).astype(np.float32), j, source_frame=j)
             w.json("/b", {"j": j, "pad": "x" * (j * 100)}, j)
     with open(path, "rb") as fh:
         reader = open_reader(fh)
         offsets = message_chunk_offsets(reader)
+        # the struct parse of the summary section finds what the mcap reader finds
+        fast_offsets, metadata = summary_offsets(fh)
+        assert fast_offsets == offsets
+        assert {n: metadata_at(fh, o) for n, (o, _len) in metadata.items()} == \
+            {m.name: dict(m.metadata) for m in reader.iter_metadata()} and "longdpm.provenance" in metadata
         seen = 0
         for off in offsets:
             record = read_chunk(fh, off)
@@ -403,3 +410,7 @@ def test_chunk_payloads_are_the_messages_data(tmp_path, compression, per_message
             assert got == [m.data for m in chunk_messages(record)]
             seen += len(got)
     assert seen == 10 and len(offsets) == (10 if per_message else 1)
+    cut = tmp_path / "cut.mcap"  # no footer: None, and readers fall back to the mcap reader
+    cut.write_bytes(path.read_bytes()[:-20])
+    with open(cut, "rb") as fh:
+        assert summary_offsets(fh) is None

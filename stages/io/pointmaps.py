@@ -25,8 +25,8 @@ from pipeline.errors import ArtifactError
 from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
-from schemas.mcap_io import (McapArtifactWriter, chunk_payloads, message_chunk_offsets, open_reader, read_chunk,
-                             read_metadata)
+from schemas.mcap_io import (McapArtifactWriter, chunk_payloads, message_chunk_offsets, metadata_at, open_reader,
+                             read_chunk, read_metadata, summary_offsets)
 from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_rays,
                             encode_tensor, qdelta_step)
 
@@ -151,7 +151,21 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
 
 
 def read_index(reader, path: Path) -> list[tuple[str, int, int, int, int]]:
-    meta = read_metadata(reader, INDEX_METADATA)
+    return _parse_index(read_metadata(reader, INDEX_METADATA), path)
+
+
+def _open_index(fh, path: Path) -> tuple[list[tuple[str, int, int, int, int]], list[int]]:
+    """(the map index, the message chunks' offsets) of an open pointmaps.mcap, from its summary section."""
+    fast = summary_offsets(fh)
+    if fast is None:  # no summary to parse: the mcap reader says what there is
+        reader = open_reader(fh)
+        return read_index(reader, path), message_chunk_offsets(reader)
+    offsets, metadata = fast
+    meta = metadata_at(fh, metadata[INDEX_METADATA][0]) if INDEX_METADATA in metadata else None
+    return _parse_index(meta, path), offsets
+
+
+def _parse_index(meta: dict | None, path: Path) -> list[tuple[str, int, int, int, int]]:
     if meta is None or meta.get("version") != LAYOUT_VERSION:
         raise ArtifactError(f"{path} was written by an older longdpm (point-map layout "
                             f"{(meta or {}).get('version', '1')}, this version reads {LAYOUT_VERSION}); rerun "
@@ -166,9 +180,7 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
     and by target log time (``start_ns <= t <= end_ns``). Decompresses only the maps asked for and the P_i(i)
     they are coded against."""
     with open(path, "rb") as fh:
-        reader = open_reader(fh)
-        index = read_index(reader, path)
-        offsets = message_chunk_offsets(reader)
+        index, offsets = _open_index(fh, path)
         where = {(kind, i, t): n for kind, i, t, _lt, n in index}
 
         def wanted(i: int, t: int, lt: int) -> bool:
@@ -222,9 +234,8 @@ def read_rows(path: Path, rows: dict[int, list[int]], reduce: Callable[[dict, in
     the maps of t != i are decoded into buffers the pool's thread reuses for its next row, so ``reduce`` must
     not keep them (P_i(i) and C_i(i) are its own)."""
     with open(path, "rb") as fh:
-        reader = open_reader(fh)
-        offsets = message_chunk_offsets(reader)
-        where = {(kind, i, t): n for kind, i, t, _lt, n in read_index(reader, path)}
+        index, offsets = _open_index(fh, path)
+        where = {(kind, i, t): n for kind, i, t, _lt, n in index}
 
         def record(kind: str, i: int, t: int):
             n = where.get((kind, i, t))
