@@ -1,8 +1,10 @@
 """register: a Sim(3) S_a_b per adjacent chunk pair (a = k, b = k + 1), mapping chunk b's frame into a's.
 
 The maths (static-aware overlap abstraction, eq. 1-2, and the fallback hierarchy) lives in
-``stages.geometry.overlap_registration``; this wrapper gathers the overlap evidence, writes the pair table and
-a Foxglove overlay of the first overlap frame's static anchors (green) and dynamic supports (red).
+``stages.geometry.overlap_registration``; this wrapper reads both chunks' overlap rows P_tau(t), one source frame
+tau at a time, reducing each to its track summary on the decode threads while the files are read (a chunk's 16
+maps at 518x518 are 70 MB decoded), then writes the pair table and a Foxglove overlay of the first overlap
+frame's static anchors (green) and dynamic supports (red).
 """
 
 from __future__ import annotations

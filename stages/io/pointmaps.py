@@ -6,7 +6,9 @@ are ``logq`` (``schemas/tensor.py`` states the bounds: every coordinate within 2
 distance from the chunk origin, a rays point within 1.5e-3 of its distance from camera i, confidences within
 0.27 %). A metadata record
 ``longdpm.pointmap_index`` lists (kind, source, target, log time, message ordinal), so a reader that wants k
-maps decompresses those k (plus the P_i(i) references of the qdelta ones) and nothing else.
+maps decompresses those k (plus the P_i(i) references of the qdelta ones) and nothing else: all at once
+(:func:`read_pointmaps`) or a source frame's row at a time, each row reduced as soon as it is decoded
+(:func:`read_rows`).
 """
 
 from __future__ import annotations
