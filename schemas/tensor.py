@@ -16,8 +16,8 @@ A message is ``uint32 little-endian header length | JSON header | array bytes``.
   between times and store zeros, which compress to almost nothing. When a step count would not fit in int16,
   the map is stored f16s instead. Decoding needs the reference: :func:`decode_tensor` takes it. Most steps fit
   in a byte (static pixels move by a few steps, a map is noise around zero), so when at most an eighth of them
-  do not, the steps are int8 (``"width": 1``) and the ``"wide"`` others follow as uint32 flat indices and int16
-  values: half the bytes to decompress and no byte planes to interleave, the same decoded floats.
+  do not, the map is ``qdelta8``: int8 steps, then the ``"wide"`` others as uint32 flat indices and int16
+  values; half the bytes to decompress and no byte planes to interleave, the same decoded floats.
 - ``rays``: for a point map P_i(i) in the chunk frame, in camera i (``T_chunk_cam`` and ``K`` in the header):
   each pixel's depth z as float16 and its point's offset from the pixel's ray, (x / z, y / z) minus the ray's
   normalised coordinates, as int16 steps of ``eps`` (default 2**-10), byte-shuffled. A predictor's point lies
@@ -29,10 +29,11 @@ A message is ``uint32 little-endian header length | JSON header | array bytes``.
 - ``logq``: for positive arrays (confidences): uint16 steps of ``log2(x)`` of size ``delta``, byte-shuffled.
   Relative error bound ``2**(delta / 2) - 1``: 0.27 % for the default ``delta = 2**-7``. Downstream stages use
   confidences through their ordering and relative thresholds, which this keeps. A map's steps usually span
-  fewer than 256 values: then they are stored as uint8 offsets from the ``"base"`` of the densest 256-step
-  window (``"width": 1``), the steps outside it as ``"wide"`` exceptions as in ``qdelta``.
+  fewer than 256 values: then the map is ``logq8``, uint8 offsets from the ``"base"`` of the densest 256-step
+  window, the steps outside it as ``"wide"`` exceptions as in ``qdelta8``.
 
-Headers without ``"width"`` (older files) are the two-byte planes; both widths decode to the same arrays.
+The one-byte codecs have their own names so that an older longdpm refuses them (unknown codec) rather than
+misreading them as two-byte planes; this version reads both.
 
 Channels with this encoding have no schema, so Foxglove lists them without trying to decode them; every dense
 channel has a Foxglove-viewable preview beside it.
@@ -158,7 +159,7 @@ def encode_qdelta(array: np.ndarray, reference: np.ndarray, eps: float = QDELTA_
     narrow = _narrow(q16, 0, "i1", "<i2")
     if narrow is None:
         return _pack(h, _shuffle(q16))
-    return _pack({**h, "width": 1, "wide": narrow[1]}, narrow[0])
+    return _pack({**h, "codec": "qdelta8", "wide": narrow[1]}, narrow[0])
 
 
 def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> bytes:
@@ -174,7 +175,7 @@ def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> by
         base = int(np.argmax(window[256:] - window[:-256]))  # the densest 256 steps (the first of equals)
         narrow = _narrow(codes, base, "u1", "<u2")
         if narrow is not None:
-            return _pack({**h, "width": 1, "base": base, "wide": narrow[1]}, narrow[0])
+            return _pack({**h, "codec": "logq8", "base": base, "wide": narrow[1]}, narrow[0])
     return _pack(h, _shuffle(codes))
 
 
@@ -275,12 +276,12 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None, step: np.nda
         return np.frombuffer(data, dtype=np.dtype(header["dtype"]), offset=off).reshape(shape), header
     if codec == "f16s":
         return _unshuffle(data, off, "<f2", shape).astype(np.float32), header
-    if codec == "qdelta":
+    if codec in ("qdelta", "qdelta8"):
         if reference is None:
             raise ValueError("a qdelta tensor decodes only against its reference map (P_i(i))")
         step = step if step is not None and header["eps"] == QDELTA_EPS else qdelta_step(reference, header["eps"])
         n = int(np.prod(shape, dtype=np.int64))
-        one_byte = header.get("width", 2) == 1
+        one_byte = codec == "qdelta8"
         steps = (np.frombuffer(data, "i1", count=n, offset=off).reshape(shape) if one_byte
                  else _unshuffle(data, off, "<i2", shape))
         q = np.multiply(steps, step, out=out, dtype=np.float32)  # int -> float32 in the loop
@@ -292,9 +293,9 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None, step: np.nda
         return q, header
     if codec == "rays":
         return _decode_rays(data, off, header), header
-    if codec == "logq":
+    if codec in ("logq", "logq8"):
         table = _logq_table(float(header["delta"]))
-        if header.get("width", 2) == 2:
+        if codec == "logq":
             return np.take(table, _unshuffle(data, off, "<u2", shape), out=out, mode="clip"), header
         n = int(np.prod(shape, dtype=np.int64))
         base = int(header["base"])

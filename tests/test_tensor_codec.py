@@ -46,7 +46,7 @@ def test_qdelta_error_bound(scale, motion, seed):
     data = encode_qdelta(x, ref)
     y, header = decode_tensor(data, reference=ref)
     norm = np.linalg.norm(ref, axis=-1, keepdims=True)
-    if header.get("codec") == "qdelta":
+    if header.get("codec") in ("qdelta", "qdelta8"):
         assert np.all(np.abs(y - x) <= QDELTA_EPS / 2 * norm + 1e-6 * np.abs(x) + 1e-30)
     else:  # the steps would overflow int16: the map is stored f16s
         assert np.all(np.abs(y - x) <= 2.0 ** -11 * np.abs(x) + 2.0 ** -25)
@@ -133,13 +133,13 @@ def test_logq_relative_error_bound_and_order(scale, seed):
     rng = np.random.default_rng(seed)
     c = (scale * (1 + rng.exponential(1.0, (9, 11)))).astype(np.float32)
     y, header = decode_tensor(encode_logq(c))
-    assert header["codec"] == "logq"
+    assert header["codec"] in ("logq", "logq8")
     assert np.all(np.abs(y / c - 1) <= 2 ** (LOGQ_DELTA / 2) - 1 + 1e-6)
     order = np.argsort(c, axis=None, kind="stable")
     assert np.all(np.diff(y.reshape(-1)[order]) >= 0)          # never reorders confidences
     bad = c.copy()
     bad[0, 0] = 0.0
-    assert read_header(encode_logq(bad))[0].get("codec", "raw") != "logq"     # non-positive: f16s or raw
+    assert read_header(encode_logq(bad))[0].get("codec", "raw") not in ("logq", "logq8")     # non-positive: f16s or raw
 
 
 def test_static_pixels_store_zero_steps_and_compress():
@@ -150,7 +150,7 @@ def test_static_pixels_store_zero_steps_and_compress():
     x = ref.copy()
     x[:10, :10] += 0.3                           # a moving object
     data = encode_qdelta(x, ref)
-    assert read_header(data)[0]["codec"] == "qdelta"
+    assert read_header(data)[0]["codec"] in ("qdelta", "qdelta8")
     raw = encode_tensor(x)
     assert len(zstandard.compress(data)) < 0.05 * len(zstandard.compress(raw))
 
@@ -187,16 +187,13 @@ def test_one_byte_steps_decode_to_the_same_floats_as_two_byte_steps(spread, wide
         two = encode_qdelta(x, ref), tensor.encode_logq(conf)
     for a, b, reference in zip(one, two, (ref, None)):
         ha, hb = read_header(a)[0], read_header(b)[0]
-        assert "width" not in hb
-        if ha["codec"] not in ("qdelta", "logq"):
+        assert hb["codec"] in ("qdelta", "logq", "f16s", "raw")
+        if ha["codec"] not in ("qdelta8", "logq8"):
             assert a == b
             continue
         ya, yb = decode_tensor(a, reference)[0], decode_tensor(b, reference)[0]
         assert ya.dtype == yb.dtype == np.float32 and np.array_equal(ya.view(np.uint32), yb.view(np.uint32))
-        if ha.get("width") == 1:
-            assert ha["wide"] <= ya.size // tensor.NARROW_MAX_WIDE and len(a) < len(b)
-        else:
-            assert a == b
+        assert ha["wide"] <= ya.size // tensor.NARROW_MAX_WIDE and len(a) < len(b)
 
 
 @settings(max_examples=40, deadline=None)
@@ -342,7 +339,7 @@ def test_written_maps_read_back_within_their_codecs_bounds(tmp_path, encoding):
     with open(tmp_path / "p.mcap", "rb") as fh:
         codecs = {read_header(m.data)[0].get("codec")
                   for _, _, m in make_reader(fh).iter_messages(topics=[topics.PRED_POINTS])}
-    assert codecs == {"qdelta", "rays" if encoding == "rays" else "f16s"}
+    assert codecs - {"qdelta"} == {"qdelta8", "rays" if encoding == "rays" else "f16s"}
     for (i, t), (P, C) in got.items():
         ref = got[(i, i)][0].astype(np.float64)
         if i == t:
