@@ -18,8 +18,9 @@ from schemas.frames import chunk_frame
 from schemas.mcap_io import McapArtifactWriter
 from schemas.pairs import overlap
 from schemas.tables import make_table, write_table
-from stages.geometry.overlap_registration import PairRegistration, RegistrationParams, register_tracks, summarise_track
+from stages.geometry.overlap_registration import PairRegistration, RegistrationParams, register_tracks
 from stages.geometry.sim3 import Sim3
+from stages.geometry.static_anchors import summarise_track
 from stages.io.transforms import read_sim3s
 
 ANCHOR_RGB = np.array([40, 200, 60], np.uint8)

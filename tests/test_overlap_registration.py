@@ -9,14 +9,9 @@ import pytest
 from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
-from stages.geometry.overlap_registration import (
-    OverlapEvidence,
-    RegistrationParams,
-    confidence_gate,
-    register_pair,
-    rigidity_mask,
-)
+from stages.geometry.overlap_registration import OverlapEvidence, RegistrationParams, register_pair
 from stages.geometry.sim3 import Sim3
+from stages.geometry.static_anchors import confidence_gate, rigidity_mask
 
 H, W = 24, 32
 METHODS = ["base-window", "all-pixels", "all-pixels-irls", "static", "static-irls"]

@@ -23,7 +23,7 @@ from scipy.sparse.csgraph import maximum_bipartite_matching
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from stages.geometry.overlap_registration import confidence_gate
+from stages.geometry.static_anchors import confidence_gate
 from stages.geometry.tracklets import Association, AssociationParams, associate_tracklets, seed_stride, \
     seed_tracklets
 

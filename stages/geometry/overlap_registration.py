@@ -79,10 +79,10 @@ chosen on the tuning seeds 100-102 of odyssey (static-irls ATE 0.058 -> 0.048 fo
 share; base-window 0.046), never on the reported seeds 0-2; ``max_points = 1e5``
 keeps the statistical error of a fit far below the predictor's (~1e-4 relative) at ~5 ms per Umeyama.
 
-What registration uses of a chunk's maps is, per source frame tau, a :class:`TrackSummary`: P_tau(tau), its
-confidence, the squared diameter ``max_{t, t'} ||P_tau(t) - P_tau(t')||^2`` of the track and its mean confidence.
+What registration uses of a chunk's maps is, per source frame tau, a ``static_anchors.TrackSummary``: P_tau(tau),
+its confidence, the squared diameter ``max_{t, t'} ||P_tau(t) - P_tau(t')||^2`` of the track and its mean confidence.
 Neither statistic depends on a threshold, so the register stage takes them on its decode threads while it reads a
-chunk, one source frame at a time, and drops the other times' maps (:func:`summarise_track`);
+chunk, one source frame at a time, and drops the other times' maps (``static_anchors.summarise_track``);
 :func:`register_pair` takes the same summaries of the full maps of :class:`OverlapEvidence`. Fits use at most
 ``max_points`` correspondences, picked deterministically (evenly spaced in (tau, row, column) order).
 """
@@ -98,10 +98,10 @@ from pydantic import Field
 from pipeline.params import StageParams
 from stages.geometry.pose_chain import shared_camera_translation, sim3_from_shared_cameras
 from stages.geometry.sim3 import Sim3, irls_sim3, umeyama_sim3
-from stages.geometry.vectors import sq_norms
+from stages.geometry.static_anchors import TrackSummary, confidence_gate, summarise_track
+from stages.geometry.vectors import as_f32, median, sq_norms
 
-__all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "TrackSummary", "register_pair",
-           "register_tracks", "summarise_track", "track_diameter_sq", "rigidity_mask", "confidence_gate"]
+__all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "register_pair", "register_tracks"]
 
 Method = Literal["base-window", "all-pixels", "all-pixels-irls", "static", "static-irls"]
 
@@ -113,8 +113,6 @@ VGGT_LONG_CONF_FACTOR = 0.1
 """VGGT-Long's confidence gate: both confidences > 0.1 x min(median c_a, median c_b) (baseline all-pixels-irls)."""
 VGGT_LONG_IRLS = {"kernel": "huber", "delta_rel": 0.1, "iterations": 5}
 """VGGT-Long's IRLS Sim(3) (Huber, delta 0.1 in units of ~ the mean depth, at most 5 iterations): baseline (c)."""
-UNINFORMATIVE_EXCESS = 1e-6
-"""Median excess confidence (cbar - 1) at or below which the confidence gate is disabled (carries no information)."""
 
 
 class RegistrationParams(StageParams):
@@ -170,20 +168,6 @@ class OverlapEvidence:
 
 
 @dataclass(frozen=True)
-class TrackSummary:
-    """What registration uses of one source frame tau's maps in one chunk (:func:`summarise_track`)."""
-
-    points: np.ndarray
-    """P_tau(tau) (H, W, 3) float32 in the chunk's frame."""
-    confidence: np.ndarray
-    """c_tau(tau) (H, W) float32."""
-    diameter_sq: np.ndarray
-    """(H, W) float32 ``max_{t, t'} ||P_tau(t) - P_tau(t')||^2`` over the overlap times (eq. 1 rigidity)."""
-    mean_confidence: np.ndarray
-    """(H, W) float32 ``mean_t c_tau(t)`` over the overlap times (eq. 1 confidence)."""
-
-
-@dataclass(frozen=True)
 class PairRegistration:
     """The registration of one pair and the evidence behind it."""
 
@@ -216,26 +200,6 @@ class PairRegistration:
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def _median(x: np.ndarray, overwrite: bool = False) -> float:
-    """np.median of a 1-D array via one partition (np.median's two-kth partition is ~8x slower).
-
-    ``overwrite=True`` partitions ``x`` in place (for temporaries).
-    """
-    n = x.size
-    if n == 0:
-        return float("nan")
-    k = n // 2
-    if overwrite:
-        x.partition(k)
-        p = x
-    else:
-        p = np.partition(x, k)
-    hi = float(p[k])
-    if n % 2:
-        return hi
-    return 0.5 * (float(p[:k].max()) + hi)
-
-
 def _validate_frames(frames_in, T_a_cam, T_b_cam) -> list[int]:
     frames = [int(f) for f in frames_in]
     if not frames:
@@ -284,10 +248,6 @@ def _validate_tracks(frames: list[int], tracks_a: list[TrackSummary], tracks_b: 
     return H, W
 
 
-def _as_f32(a: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float32)
-
-
 def _own_depths(points: list[np.ndarray], T_cam: np.ndarray) -> np.ndarray:
     """Camera z of each own-time map in its own camera, concatenated: (|Omega| * H * W,) float32."""
     n = points[0].shape[0]
@@ -313,11 +273,11 @@ def _median_depths(own_a: list[np.ndarray], own_b: list[np.ndarray], T_a: np.nda
     da, db = _own_depths(own_a, T_a), _own_depths(own_b, T_b)
     ok = (da > 0) & (db > 0)
     if int(ok.sum()) >= 3:
-        ma, mb = _median(da[ok], overwrite=True), _median(db[ok], overwrite=True)
+        ma, mb = median(da[ok], overwrite=True), median(db[ok], overwrite=True)
         return ma, mb, ma / mb
     tiny = 1e-12
-    ma = max(_median(np.linalg.norm(np.concatenate(own_a), axis=1)), tiny)
-    mb = max(_median(np.linalg.norm(np.concatenate(own_b), axis=1)), tiny)
+    ma = max(median(np.linalg.norm(np.concatenate(own_a), axis=1)), tiny)
+    mb = max(median(np.linalg.norm(np.concatenate(own_b), axis=1)), tiny)
     return ma, mb, 1.0
 
 
@@ -326,46 +286,6 @@ def _apply(S: Sim3, x: np.ndarray) -> np.ndarray:
     A = S.scale * S.R
     x = x.astype(np.float64, copy=False)
     return x[:, 0:1] * A[:, 0] + x[:, 1:2] * A[:, 1] + x[:, 2:3] * A[:, 2] + S.t
-
-
-def track_diameter_sq(track: list[np.ndarray]) -> np.ndarray:
-    """Eq. 1's rigidity statistic of one source frame tau: (H, W) float32 ``max_{t, t'} ||P(t) - P(t')||^2`` over
-    ``track``, its maps P_tau(t) (H, W, 3) at every overlap time (zeros for a single time)."""
-    H, W = track[0].shape[:2]
-    d2 = np.zeros(H * W, np.float32)
-    # scratch reused across the pairs: fresh multi-MB temporaries cost page faults
-    buf, norms = np.empty((H, W, 3), np.float32), np.empty(H * W, np.float32)
-    for i in range(len(track)):
-        for j in range(i + 1, len(track)):
-            np.maximum(d2, sq_norms(np.subtract(track[i], track[j], out=buf), out=norms), out=d2)
-    return d2.reshape(H, W)
-
-
-def rigidity_mask(track: list[np.ndarray], threshold: float) -> np.ndarray:
-    """Eq. 1 rigidity of one source frame: (H, W) True where ``max_{t, t'} ||P(t) - P(t')|| < threshold``."""
-    return track_diameter_sq(track) < np.float32(threshold) ** 2
-
-
-def summarise_track(row: dict[int, tuple[np.ndarray, np.ndarray]], tau: int, frames: list[int]) -> TrackSummary:
-    """The :class:`TrackSummary` of source frame ``tau`` from ``row``: t -> (P_tau(t) (H, W, 3), c_tau(t) (H, W))
-    for every t in ``frames`` (the overlap times, tau among them)."""
-    points = [_as_f32(row[t][0]) for t in frames]
-    mean_conf = sum(_as_f32(row[t][1]) for t in frames) / np.float32(len(frames))
-    return TrackSummary(_as_f32(row[tau][0]), _as_f32(row[tau][1]), track_diameter_sq(points), mean_conf)
-
-
-def confidence_gate(cbar: np.ndarray, gamma_c: float) -> tuple[np.ndarray, bool]:
-    """Eq. 1 confidence test on mean overlap confidences ``cbar`` (any shape): ``(passes, informative)``.
-
-    Passes when ``max(cbar - 1, 0) >= gamma_c * median(max(cbar - 1, 0))``; when that median is
-    <= ``UNINFORMATIVE_EXCESS`` the confidence carries no information and everything passes (informative False).
-    """
-    e = np.maximum(cbar - np.float32(1.0), np.float32(0.0))
-    flat = e.reshape(-1)
-    med = _median(flat[:: max(1, flat.size // (1 << 18))])  # a deterministic subsample is plenty for a gate
-    if not med > UNINFORMATIVE_EXCESS:
-        return np.ones(e.shape, bool), False
-    return e >= np.float32(gamma_c * med), True
 
 
 def _gather(views: list[np.ndarray], idx: np.ndarray, n_pix: int) -> np.ndarray:
@@ -466,8 +386,8 @@ def register_tracks(frames: list[int], tracks_a: list[TrackSummary], tracks_b: l
     frames = _validate_frames(frames, T_a_cam, T_b_cam)
     H, W = _validate_tracks(frames, tracks_a, tracks_b)
     O, N = len(frames), H * W
-    own_a = [_as_f32(tr.points).reshape(N, 3) for tr in tracks_a]
-    own_b = [_as_f32(tr.points).reshape(N, 3) for tr in tracks_b]
+    own_a = [as_f32(tr.points).reshape(N, 3) for tr in tracks_a]
+    own_b = [as_f32(tr.points).reshape(N, 3) for tr in tracks_b]
     T_a = np.asarray(T_a_cam, dtype=np.float64)
     T_b = np.asarray(T_b_cam, dtype=np.float64)
     med_a, med_b, s_depth = _median_depths(own_a, own_b, T_a, T_b)
@@ -484,7 +404,7 @@ def register_tracks(frames: list[int], tracks_a: list[TrackSummary], tracks_b: l
         return _gather(own_b, sub, N), _gather(own_a, sub, N)
 
     def own_conf(tracks: list[TrackSummary], idx: np.ndarray) -> np.ndarray:
-        return _gather([_as_f32(tr.confidence).reshape(N) for tr in tracks], idx, N).astype(np.float64)
+        return _gather([as_f32(tr.confidence).reshape(N) for tr in tracks], idx, N).astype(np.float64)
 
     def weighted_pairs(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sub = _subsample(idx, p.max_points)
@@ -505,9 +425,9 @@ def register_tracks(frames: list[int], tracks_a: list[TrackSummary], tracks_b: l
         reasons.append(f"all-pixels: unweighted Umeyama on all {O * N} overlap pixels of {O} frame(s), no "
                        "confidence gate")
     elif p.method == "all-pixels-irls":
-        ca = np.stack([_as_f32(tr.confidence) for tr in tracks_a]).reshape(-1)
-        cb = np.stack([_as_f32(tr.confidence) for tr in tracks_b]).reshape(-1)
-        thr = VGGT_LONG_CONF_FACTOR * min(_median(ca), _median(cb))
+        ca = np.stack([as_f32(tr.confidence) for tr in tracks_a]).reshape(-1)
+        cb = np.stack([as_f32(tr.confidence) for tr in tracks_b]).reshape(-1)
+        thr = VGGT_LONG_CONF_FACTOR * min(median(ca), median(cb))
         idx = np.flatnonzero((ca > thr) & (cb > thr))
         src, dst, w = weighted_pairs(idx)
         fit = _fit(src, dst, w, VGGT_LONG_IRLS, p, med_a, s_depth, check_condition=False)

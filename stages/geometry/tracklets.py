@@ -51,7 +51,7 @@ from scipy.sparse.csgraph import connected_components, min_weight_full_bipartite
 from scipy.spatial import cKDTree
 
 from pipeline.params import StageParams
-from stages.geometry.overlap_registration import confidence_gate
+from stages.geometry.static_anchors import confidence_gate
 
 __all__ = ["AssociationParams", "Association", "seed_stride", "seed_tracklets", "associate_tracklets",
            "assign_one_to_one", "direction_cue"]

@@ -18,3 +18,28 @@ def sq_norms(d: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     s = np.add(d[:, 0], d[:, 1], out=out)
     s += d[:, 2]
     return s
+
+
+def median(x: np.ndarray, overwrite: bool = False) -> float:
+    """np.median of a 1-D array via one partition (np.median's two-kth partition is ~8x slower).
+
+    ``overwrite=True`` partitions ``x`` in place (for temporaries).
+    """
+    n = x.size
+    if n == 0:
+        return float("nan")
+    k = n // 2
+    if overwrite:
+        x.partition(k)
+        p = x
+    else:
+        p = np.partition(x, k)
+    hi = float(p[k])
+    if n % 2:
+        return hi
+    return 0.5 * (float(p[:k].max()) + hi)
+
+
+def as_f32(a: np.ndarray) -> np.ndarray:
+    """``a`` as a C-contiguous float32 array (no copy when it is one)."""
+    return np.ascontiguousarray(a, dtype=np.float32)
