@@ -15,8 +15,8 @@ A message is ``uint32 little-endian header length | JSON header | array bytes``.
   ``2**-10 * ||R||`` (9.8e-4 of the source pixel's distance from the chunk origin, about its depth). Static pixels move by less than a step
   between times and store zeros, which compress to almost nothing. When a step count would not fit in int16,
   the map is stored f16s instead. Decoding needs the reference: :func:`decode_tensor` takes it. Most steps fit
-  in a byte (static pixels move by a few steps, a map is noise around zero), so when at most an eighth of them
-  do not, the map is ``qdelta8``: int8 steps, then the ``"wide"`` others as uint32 flat indices and int16
+  in a byte (static pixels move by a few steps, a map is noise around zero), so when at most 1/32 of them do
+  not, the map is ``qdelta8``: int8 steps, then the ``"wide"`` others as uint32 flat indices and int16
   values; half the bytes to decompress and no byte planes to interleave, the same decoded floats.
 - ``rays``: for a point map P_i(i) in the chunk frame, in camera i (``T_chunk_cam`` and ``K`` in the header):
   each pixel's depth z as float16 and its point's offset from the pixel's ray, (x / z, y / z) minus the ray's
@@ -29,8 +29,8 @@ A message is ``uint32 little-endian header length | JSON header | array bytes``.
 - ``logq``: for positive arrays (confidences): uint16 steps of ``log2(x)`` of size ``delta``, byte-shuffled.
   Relative error bound ``2**(delta / 2) - 1``: 0.27 % for the default ``delta = 2**-7``. Downstream stages use
   confidences through their ordering and relative thresholds, which this keeps. A map's steps usually span
-  fewer than 256 values: then the map is ``logq8``, uint8 offsets from the ``"base"`` of the densest 256-step
-  window, the steps outside it as ``"wide"`` exceptions as in ``qdelta8``.
+  fewer than 256 values: when at most 1/1024 fall outside the densest 256-step window, the map is ``logq8``,
+  uint8 offsets from that window's ``"base"``, the others as ``"wide"`` exceptions as in ``qdelta8``.
 
 The one-byte codecs have their own names so that an older longdpm refuses them (unknown codec) rather than
 misreading them as two-byte planes; this version reads both.
@@ -74,19 +74,25 @@ def _unshuffle(buf, offset: int, dtype: str, shape: list[int]) -> np.ndarray:
     return out.view(dtype).reshape(shape)
 
 
-NARROW_MAX_WIDE = 8
-"""A map is stored one byte per step when at most 1 / NARROW_MAX_WIDE of its steps need the wide exceptions."""
+# After zstd a wide exception costs about 3 bytes (its index does not compress), while dropping the high-byte
+# plane saves a quarter to a third of a qdelta map (the sign of noise around zero fills it) but almost nothing of a
+# logq map (its high bytes are nearly constant). Measured on oracle 518x518 and rgbd-flow 640x480 maps: qdelta8
+# stays smaller up to ~5 % wide, logq8 at 11 % wide took twice the bytes of logq.
+QDELTA8_MAX_WIDE = 32
+"""A qdelta map is stored one byte per step when at most 1 / QDELTA8_MAX_WIDE of its steps are wide."""
+LOGQ8_MAX_WIDE = 1024
+"""A logq map is stored one byte per step when at most 1 / LOGQ8_MAX_WIDE of its steps are wide."""
 
 
-def _narrow(steps: np.ndarray, offset: int, dtype: str, wide_dtype: str) -> tuple[bytes, int] | None:
+def _narrow(steps: np.ndarray, offset: int, dtype: str, wide_dtype: str, max_wide: int) -> tuple[bytes, int] | None:
     """(payload, number of wide steps) of integer ``steps`` as one byte each, ``steps - offset`` in ``dtype``
     (``i1`` or ``u1``), then the steps outside that byte's range as uint32 flat indices and ``wide_dtype``
-    values (their byte is 0); None when more than 1 / NARROW_MAX_WIDE of them are wide."""
+    values (their byte is 0); None when more than 1 / ``max_wide`` of them are wide."""
     flat = steps.reshape(-1)
     info = np.iinfo(dtype)
     small = flat.astype(np.int32) - offset
     wide = np.flatnonzero((small < info.min) | (small > info.max))
-    if wide.size > flat.size // NARROW_MAX_WIDE:
+    if wide.size > flat.size // max_wide:
         return None
     small[wide] = 0
     return (small.astype(dtype).tobytes() + wide.astype("<u4").tobytes() + flat[wide].astype(wide_dtype).tobytes(),
@@ -156,7 +162,7 @@ def encode_qdelta(array: np.ndarray, reference: np.ndarray, eps: float = QDELTA_
         return encode_f16(array, **meta)
     h = {"dtype": "<f4", "shape": list(array.shape), "codec": "qdelta", "eps": eps, **meta}
     q16 = q.astype("<i2")
-    narrow = _narrow(q16, 0, "i1", "<i2")
+    narrow = _narrow(q16, 0, "i1", "<i2", QDELTA8_MAX_WIDE)
     if narrow is None:
         return _pack(h, _shuffle(q16))
     return _pack({**h, "codec": "qdelta8", "wide": narrow[1]}, narrow[0])
@@ -173,7 +179,7 @@ def encode_logq(array: np.ndarray, delta: float = LOGQ_DELTA, **meta: Any) -> by
     if codes.size:
         window = np.concatenate([[0], np.cumsum(np.bincount(codes.reshape(-1), minlength=65536))])
         base = int(np.argmax(window[256:] - window[:-256]))  # the densest 256 steps (the first of equals)
-        narrow = _narrow(codes, base, "u1", "<u2")
+        narrow = _narrow(codes, base, "u1", "<u2", LOGQ8_MAX_WIDE)
         if narrow is not None:
             return _pack({**h, "codec": "logq8", "base": base, "wide": narrow[1]}, narrow[0])
     return _pack(h, _shuffle(codes))

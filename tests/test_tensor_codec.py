@@ -168,7 +168,7 @@ def test_qdelta_needs_its_reference_and_raw_is_unchanged():
        seed=st.integers(0, 2**31 - 1))
 def test_one_byte_steps_decode_to_the_same_floats_as_two_byte_steps(spread, wide_share, seed):
     """qdelta / logq steps stored one byte each, with the wide steps as exceptions, decode bit for bit to what the
-    two-byte planes give; more than an eighth of wide steps keep the two-byte planes."""
+    two-byte planes give; more wide steps than the codec's limit keep the two-byte planes."""
     from schemas import tensor
 
     rng = np.random.default_rng(seed)
@@ -185,7 +185,7 @@ def test_one_byte_steps_decode_to_the_same_floats_as_two_byte_steps(spread, wide
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(tensor, "_narrow", lambda *a: None)   # the two-byte planes of older files
         two = encode_qdelta(x, ref), tensor.encode_logq(conf)
-    for a, b, reference in zip(one, two, (ref, None)):
+    for a, b, reference, max_wide in zip(one, two, (ref, None), (tensor.QDELTA8_MAX_WIDE, tensor.LOGQ8_MAX_WIDE)):
         ha, hb = read_header(a)[0], read_header(b)[0]
         assert hb["codec"] in ("qdelta", "logq", "f16s", "raw")
         if ha["codec"] not in ("qdelta8", "logq8"):
@@ -193,7 +193,7 @@ def test_one_byte_steps_decode_to_the_same_floats_as_two_byte_steps(spread, wide
             continue
         ya, yb = decode_tensor(a, reference)[0], decode_tensor(b, reference)[0]
         assert ya.dtype == yb.dtype == np.float32 and np.array_equal(ya.view(np.uint32), yb.view(np.uint32))
-        assert ha["wide"] <= ya.size // tensor.NARROW_MAX_WIDE and len(a) < len(b)
+        assert ha["wide"] <= ya.size // max_wide and len(a) < len(b)
 
 
 @settings(max_examples=40, deadline=None)
