@@ -101,9 +101,12 @@ from stages.geometry.sim3 import Sim3, irls_sim3, umeyama_sim3
 from stages.geometry.static_anchors import TrackSummary, confidence_gate, summarise_track
 from stages.geometry.vectors import as_f32, median, sq_norms
 
-__all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "register_pair", "register_tracks"]
+__all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "STATIC_METHODS", "register_pair",
+           "register_tracks"]
 
 Method = Literal["base-window", "all-pixels", "all-pixels-irls", "static", "static-irls"]
+STATIC_METHODS = ("static", "static-irls")
+"""The methods that test each track over the overlap times (eq. 1); the others use each P_tau(tau) alone."""
 
 SPREAD_GRID = 4
 """Anchor spread is measured on a SPREAD_GRID x SPREAD_GRID grid of image cells."""
@@ -372,8 +375,9 @@ def _blend_camera_translation(S: Sim3, T_a: np.ndarray, T_b: np.ndarray, share: 
 def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegistration:
     """``S_a_b`` for one adjacent chunk pair from its overlap evidence (see the module docstring)."""
     frames = _validate(ev)
-    tracks = [[summarise_track({t: maps[(tau, t)] for t in frames}, tau, frames) for tau in frames]
-              for maps in (ev.maps_a, ev.maps_b)]
+    static = params.method in STATIC_METHODS
+    tracks = [[summarise_track({t: maps[(tau, t)] for t in (frames if static else [tau])}, tau,
+                               frames if static else [tau]) for tau in frames] for maps in (ev.maps_a, ev.maps_b)]
     return register_tracks(frames, tracks[0], tracks[1], ev.T_a_cam, ev.T_b_cam, params)
 
 
@@ -495,7 +499,7 @@ def register_tracks(frames: list[int], tracks_a: list[TrackSummary], tracks_b: l
 
     if fit is not None and fit.S is not None:
         S, src, dst = fit.S, fit.src, fit.dst
-        if p.method in ("static", "static-irls") and p.camera_centre_share > 0:
+        if p.method in STATIC_METHODS and p.camera_centre_share > 0:
             S = _blend_camera_translation(S, T_a, T_b, p.camera_centre_share)
             reasons.append(f"translation {p.camera_centre_share:g} from the overlap camera centres")
     else:
