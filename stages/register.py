@@ -71,8 +71,7 @@ class RegisterStage(Stage):
                 frames, _, T, _ = read_cameras(ctx.input("predict", unit, "cameras.parquet"))
                 row = {int(f): j for j, f in enumerate(frames)}
                 cams[c] = T[[row[f] for f in shared]]
-                pending[c] = read_rows(ctx.input("predict", unit, "pointmaps.mcap"), rows,
-                                       lambda maps, tau: summarise_track(maps, tau, list(maps)), pool)
+                pending[c] = read_rows(ctx.input("predict", unit, "pointmaps.mcap"), rows, summarise_track, pool)
             tracks = {c: [pending[c][tau].result() for tau in shared] for c in (a, b)}
         r = register_tracks(shared, tracks[a], tracks[b], cams[a], cams[b], p)
         write_table(ctx.out / "pair.parquet", make_table("pair_transforms", pair_row(ctx.index, a, b, len(shared), r)))

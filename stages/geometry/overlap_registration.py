@@ -376,8 +376,8 @@ def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegist
     """``S_a_b`` for one adjacent chunk pair from its overlap evidence (see the module docstring)."""
     frames = _validate(ev)
     static = params.method in STATIC_METHODS
-    tracks = [[summarise_track({t: maps[(tau, t)] for t in (frames if static else [tau])}, tau,
-                               frames if static else [tau]) for tau in frames] for maps in (ev.maps_a, ev.maps_b)]
+    tracks = [[summarise_track({t: maps[(tau, t)] for t in (frames if static else [tau])}, tau) for tau in frames]
+              for maps in (ev.maps_a, ev.maps_b)]
     return register_tracks(frames, tracks[0], tracks[1], ev.T_a_cam, ev.T_b_cam, params)
 
 

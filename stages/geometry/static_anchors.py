@@ -53,11 +53,11 @@ def rigidity_mask(track: list[np.ndarray], threshold: float) -> np.ndarray:
     return track_diameter_sq(track) < np.float32(threshold) ** 2
 
 
-def summarise_track(row: dict[int, tuple[np.ndarray, np.ndarray]], tau: int, frames: list[int]) -> TrackSummary:
+def summarise_track(row: dict[int, tuple[np.ndarray, np.ndarray]], tau: int) -> TrackSummary:
     """The :class:`TrackSummary` of source frame ``tau`` from ``row``: t -> (P_tau(t) (H, W, 3), c_tau(t) (H, W))
-    for every t in ``frames`` (the overlap times, tau among them)."""
-    points = [as_f32(row[t][0]) for t in frames]
-    mean_conf = sum(as_f32(row[t][1]) for t in frames) / np.float32(len(frames))
+    for every overlap time t, tau among them (the mean confidence sums them in ``row``'s order)."""
+    points = [as_f32(p) for p, _ in row.values()]
+    mean_conf = sum(as_f32(c) for _, c in row.values()) / np.float32(len(row))
     return TrackSummary(as_f32(row[tau][0]), as_f32(row[tau][1]), track_diameter_sq(points), mean_conf)
 
 

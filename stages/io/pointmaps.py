@@ -199,9 +199,7 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
                 yield (read_chunk(fh, offsets[where[(kind, i, t)]]), ref, None if ref is None else steps[i])
 
         def decode(job) -> np.ndarray:
-            record, reference, step = job
-            (data,) = chunk_payloads(record)
-            return decode_tensor(data, reference, step)[0]
+            return _decode_record(*job)
 
         # the file is read on this thread; zstd and numpy (which release the GIL) decode on DECODE_THREADS
         with ThreadPoolExecutor(DECODE_THREADS) as pool:
@@ -211,6 +209,13 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
             decoded = dict(zip(tasks, _ordered_map(pool, decode, jobs(tasks, refs, steps))))
         return {(i, t): (refs[i] if i == t else decoded[(i, t, "points")], decoded[(i, t, "confidence")])
                 for i, t in keys}
+
+
+def _decode_record(record, reference: np.ndarray | None = None, step: np.ndarray | None = None,
+                   out: np.ndarray | None = None) -> np.ndarray:
+    """The array of a one-map Chunk record (``decode_tensor``'s reference, step and out)."""
+    (data,) = chunk_payloads(record)
+    return decode_tensor(data, reference, step, out)[0]
 
 
 _SCRATCH = threading.local()
@@ -246,19 +251,15 @@ def read_rows(path: Path, rows: dict[int, list[int]], reduce: Callable[[dict, in
             return read_chunk(fh, offsets[n])
 
         def job(i: int, targets: list[int], points: list, conf: list):
-            def decode(rec, reference=None, step=None, out=None):
-                (data,) = chunk_payloads(rec)
-                return decode_tensor(data, reference, step, out)[0]
-
-            ref = decode(points[targets.index(i)])
+            ref = _decode_record(points[targets.index(i)])
             step = qdelta_step(ref, QDELTA_EPS) if len(targets) > 1 else None
             pool_p, pool_c = _buffers(len(targets) - 1, ref.shape), _buffers(len(targets) - 1, ref.shape[:2])
             row, j = {}, 0
             for t, pr, cr in zip(targets, points, conf):
                 if t == i:
-                    row[t] = ref, decode(cr)
+                    row[t] = ref, _decode_record(cr)
                 else:
-                    row[t] = decode(pr, ref, step, pool_p[j]), decode(cr, out=pool_c[j])
+                    row[t] = _decode_record(pr, ref, step, pool_p[j]), _decode_record(cr, out=pool_c[j])
                     j += 1
             return reduce(row, i)
 
