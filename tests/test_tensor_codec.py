@@ -374,6 +374,15 @@ def test_written_maps_read_back_within_their_codecs_bounds(tmp_path, encoding):
     with pytest.raises(ArtifactError, match="no points P_0"):
         with ThreadPoolExecutor(1) as pool:
             read_rows(tmp_path / "p.mcap", {0: [0, 7]}, keep, pool)
+    # a file cut short (a crash, a full disk) is named with the fix, by either reader
+    cut = tmp_path / "unit" / "pointmaps.mcap"
+    cut.parent.mkdir()
+    cut.write_bytes((tmp_path / "p.mcap").read_bytes()[:-100])
+    with pytest.raises(ArtifactError, match=r"cut short .*delete .*unit and rerun `longdpm run`"):
+        read_pointmaps(cut)
+    with pytest.raises(ArtifactError, match="cut short"):
+        with ThreadPoolExecutor(1) as pool:
+            read_rows(cut, {0: [0]}, keep, pool)
 
 
 @pytest.mark.parametrize("compression", ["zstd", "none"])
@@ -407,7 +416,7 @@ def test_chunk_payloads_are_the_messages_data(tmp_path, compression, per_message
             assert got == [m.data for m in chunk_messages(record)]
             seen += len(got)
     assert seen == 10 and len(offsets) == (10 if per_message else 1)
-    cut = tmp_path / "cut.mcap"  # no footer: None, and readers fall back to the mcap reader
+    cut = tmp_path / "cut.mcap"  # no footer: None (the pointmaps readers then say the file is cut short)
     cut.write_bytes(path.read_bytes()[:-20])
     with open(cut, "rb") as fh:
         assert summary_offsets(fh) is None

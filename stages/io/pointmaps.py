@@ -27,8 +27,8 @@ from pipeline.errors import ArtifactError
 from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
-from schemas.mcap_io import (McapArtifactWriter, chunk_payloads, message_chunk_offsets, metadata_at, open_reader,
-                             read_chunk, read_metadata, summary_offsets)
+from schemas.mcap_io import (McapArtifactWriter, chunk_payloads, metadata_at, read_chunk, read_metadata,
+                             summary_offsets)
 from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_rays,
                             encode_tensor, qdelta_step)
 
@@ -157,11 +157,12 @@ def read_index(reader, path: Path) -> list[tuple[str, int, int, int, int]]:
 
 
 def _open_index(fh, path: Path) -> tuple[list[tuple[str, int, int, int, int]], list[int]]:
-    """(the map index, the message chunks' offsets) of an open pointmaps.mcap, from its summary section."""
+    """(the map index, the message chunks' offsets) of an open pointmaps.mcap, from its summary section (our
+    writer ends every file with one; without it no map can be found)."""
     fast = summary_offsets(fh)
-    if fast is None:  # no summary to parse: the mcap reader says what there is
-        reader = open_reader(fh)
-        return read_index(reader, path), message_chunk_offsets(reader)
+    if fast is None:
+        raise ArtifactError(f"{path} is cut short (no MCAP summary at its end); delete {path.parent} and rerun "
+                            "`longdpm run` to recompute it")
     offsets, metadata = fast
     meta = metadata_at(fh, metadata[INDEX_METADATA][0]) if INDEX_METADATA in metadata else None
     return _parse_index(meta, path), offsets
