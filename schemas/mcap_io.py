@@ -155,7 +155,7 @@ def summary_offsets(fh) -> tuple[list[int], dict[str, tuple[int, int]]] | None:
     """(file offsets of the chunks that hold messages, in write order; metadata name -> (offset, length)) from
     the summary section alone, parsed with struct: what :func:`message_chunk_offsets` and :func:`read_metadata`
     take from the mcap reader, whose field-by-field parse of a few hundred chunk indexes cost 8 ms per file.
-    None when the file has no footer or summary (then use the reader)."""
+    None when the file has no footer or summary (it was cut short: a reader that needs the offsets cannot go on)."""
     fh.seek(0, 2)
     size = fh.tell()
     if size < 2 * len(_MAGIC) + _FOOTER:
