@@ -204,3 +204,17 @@ def test_gc_user_errors(tmp_path, capsys):
     assert "not a longdpm run directory" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="unknown keep policy"):
         gc(tmp_path, "nothing")  # type: ignore[arg-type]
+
+
+def test_gc_of_a_file_cut_short_names_the_unit_and_changes_nothing(work, capsys):
+    """A pointmaps.mcap cut short (a crash, a full disk): one line naming the unit to delete, exit 1; that unit's
+    files are left as they are (units before it are pruned, each on its own) and no copy is left behind."""
+    _log, run = work
+    unit = run / "predict" / "chunk-00001"
+    cut = unit / "pointmaps.mcap"
+    cut.write_bytes(cut.read_bytes()[: cut.stat().st_size * 2 // 3])
+    before = {p.name: p.read_bytes() for p in unit.iterdir()}
+    assert run_cli("gc", run) == 1
+    err = capsys.readouterr().err
+    assert "cut short" in err and f"delete {unit}" in err and len(err.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in unit.iterdir()} == before

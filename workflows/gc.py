@@ -27,7 +27,7 @@ from pipeline.errors import ArtifactError, ConfigError
 from pipeline.lock import RunLock
 from pipeline.store import MANIFEST, Manifest, RunStore
 from schemas import topics
-from schemas.mcap_io import McapArtifactWriter, message_chunk_offsets, open_reader, read_chunk_messages
+from schemas.mcap_io import McapArtifactWriter, open_reader, read_chunk_messages
 from schemas.pairs import required_pairs
 from schemas.tensor import MESSAGE_ENCODING as TENSOR_ENCODING
 from workflows.graph import STAGES
@@ -140,16 +140,17 @@ def _prune_pointmaps(store: RunStore, unit: str, m: Manifest, keep: set[tuple[in
     Order: the pruned copy is written beside the file, then the manifest is marked, then the copy replaces the
     file. A crash between the last two leaves a marked unit with its full file (safe: it is only recomputed
     sooner than needed); the next gc finishes the job."""
-    from stages.io.pointmaps import INDEX_METADATA, LAYOUT_VERSION, read_index
+    from stages.io.pointmaps import INDEX_METADATA, LAYOUT_VERSION, open_index
 
     path = store.unit_dir("predict", unit) / "pointmaps.mcap"
     for old in path.parent.glob(f".{path.name}.*.tmp"):
         old.unlink()  # a copy a crashed gc left
     with open(path, "rb") as fh:
-        reader = open_reader(fh)
-        index = read_index(reader, path)
+        index, offsets = open_index(fh, path)  # a file cut short stops here, with the unit to delete
         if all((i, t) in keep for _kind, i, t, _lt, _n in index):
             return False  # pruned already (the manifest was marked first), or nothing to drop
+        fh.seek(0)
+        reader = open_reader(fh)
         summary = reader.get_summary()
         metadata = {r.name: dict(r.metadata) for r in reader.iter_metadata() if r.name != INDEX_METADATA}
         by_ordinal = {n: (kind, i, t, lt) for kind, i, t, lt, n in index}
@@ -160,7 +161,7 @@ def _prune_pointmaps(store: RunStore, unit: str, m: Manifest, keep: set[tuple[in
             with McapArtifactWriter(tmp, provenance=metadata.pop(topics.PROVENANCE_METADATA, None),
                                     chunk_per_message=True) as w:
                 ordinal = 0
-                for offset in message_chunk_offsets(reader):
+                for offset in offsets:
                     for msg in read_chunk_messages(fh, offset):
                         entry = by_ordinal.get(ordinal)
                         ordinal += 1

@@ -63,8 +63,7 @@ def _check_out_dir(out: Path) -> None:
 def export_predictions(run_dir: str | Path, out_dir: str | Path, fmt: ExportFormat = "npz") -> dict:
     """Write every chunk's predictions of ``run_dir`` into ``out_dir`` as ``chunk-{k:05d}.{fmt}``; returns
     {"chunks", "bytes", "format", "out_dir"}."""
-    from schemas.mcap_io import open_reader
-    from stages.io.pointmaps import read_cameras, read_index, read_pointmaps
+    from stages.io.pointmaps import open_index, read_cameras, read_pointmaps
 
     store = RunStore(run_dir)
     store.read_run_info()  # a clear line when run_dir is not a run directory
@@ -88,7 +87,7 @@ def export_predictions(run_dir: str | Path, out_dir: str | Path, fmt: ExportForm
         maps_path = store.output("predict", unit, "pointmaps.mcap")
         pairs = _chunk_pairs(ranges, k, int(m.params["track_every"]))
         with open(maps_path, "rb") as fh:
-            stored = {(i, t) for kind, i, t, _lt, _n in read_index(open_reader(fh), maps_path) if kind == "points"}
+            stored = {(i, t) for kind, i, t, _lt, _n in open_index(fh, maps_path)[0] if kind == "points"}
         lacking = [p for p in pairs if p not in stored]
         if lacking:
             raise ArtifactError(f"{maps_path} lacks {len(lacking)} of its {len(pairs)} maps (P_{lacking[0][0]}"

@@ -156,7 +156,7 @@ def read_index(reader, path: Path) -> list[tuple[str, int, int, int, int]]:
     return _parse_index(read_metadata(reader, INDEX_METADATA), path)
 
 
-def _open_index(fh, path: Path) -> tuple[list[tuple[str, int, int, int, int]], list[int]]:
+def open_index(fh, path: Path) -> tuple[list[tuple[str, int, int, int, int]], list[int]]:
     """(the map index, the message chunks' offsets) of an open pointmaps.mcap, from its summary section (our
     writer ends every file with one; without it no map can be found)."""
     fast = summary_offsets(fh)
@@ -183,7 +183,7 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
     and by target log time (``start_ns <= t <= end_ns``). Decompresses only the maps asked for and the P_i(i)
     they are coded against."""
     with open(path, "rb") as fh:
-        index, offsets = _open_index(fh, path)
+        index, offsets = open_index(fh, path)
         where = {(kind, i, t): n for kind, i, t, _lt, n in index}
 
         def wanted(i: int, t: int, lt: int) -> bool:
@@ -242,7 +242,7 @@ def read_rows(path: Path, rows: dict[int, list[int]], reduce: Callable[[dict, in
     the maps of t != i are decoded into buffers the pool's thread reuses for its next row, so ``reduce`` must
     not keep them (P_i(i) and C_i(i) are its own)."""
     with open(path, "rb") as fh:
-        index, offsets = _open_index(fh, path)
+        index, offsets = open_index(fh, path)
         where = {(kind, i, t): n for kind, i, t, _lt, n in index}
 
         def record(kind: str, i: int, t: int):
