@@ -62,9 +62,54 @@ SCHEMAS: dict[str, tuple[pa.Schema, str]] = {
 }
 
 
+# numpy <-> Arrow through buffers, not pa.array / Array.to_numpy: pyarrow imports pandas on their first call, 0.35 s
+# of every process (a single-stage rerun, each Dask worker) that reads or writes a table
+_NUMERIC = {pa.int8(): np.int8, pa.int32(): np.int32, pa.int64(): np.int64, pa.float32(): np.float32,
+            pa.float64(): np.float64}
+
+
+def _to_arrow(values: Any, type_: pa.DataType) -> pa.Array:
+    """A 1-D sequence as an Arrow array of ``type_`` without nulls; integers must fit exactly (as in pa.array)."""
+    if pa.types.is_string(type_):
+        data = [v.encode() for v in values]  # str only: a None or a number is a bug in the caller
+        offsets = np.zeros(len(data) + 1, np.int32)
+        np.cumsum([len(b) for b in data], out=offsets[1:])
+        return pa.Array.from_buffers(type_, len(data), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))])
+    v = np.asarray(values).reshape(-1)
+    if pa.types.is_boolean(type_):
+        if v.dtype != bool:
+            raise TypeError(f"a bool column needs bool values, got {v.dtype}")
+        return pa.Array.from_buffers(type_, len(v), [None, pa.py_buffer(np.packbits(v, bitorder="little"))])
+    out = np.ascontiguousarray(v, dtype=_NUMERIC[type_])
+    if pa.types.is_integer(type_) and v.size and not np.array_equal(out, v):
+        raise ValueError(f"values do not fit {type_} exactly")
+    return pa.Array.from_buffers(type_, len(out), [None, pa.py_buffer(out)])
+
+
+def _to_numpy(arr: pa.Array) -> np.ndarray:
+    """Inverse of :func:`_to_arrow` (read-only for numbers, as Array.to_numpy); strings as an object array."""
+    if arr.null_count:
+        raise ArtifactError(f"a table column holds {arr.null_count} nulls; rerun `longdpm run` to rebuild it")
+    n, t = len(arr), arr.type
+    if pa.types.is_string(t):
+        if n == 0:
+            return np.zeros(0, object)
+        offsets = np.frombuffer(arr.buffers()[1], np.int32, count=n + 1, offset=4 * arr.offset)
+        data = arr.buffers()[2].to_pybytes()
+        return np.array([data[a:b].decode() for a, b in zip(offsets[:-1].tolist(), offsets[1:].tolist())], object)
+    if pa.types.is_boolean(t):
+        if n == 0:
+            return np.zeros(0, bool)
+        bits = np.frombuffer(arr.buffers()[1], np.uint8)
+        return np.unpackbits(bits, count=arr.offset + n, bitorder="little")[arr.offset:].astype(bool)
+    dtype = np.dtype(_NUMERIC[t])
+    if n == 0:
+        return np.zeros(0, dtype)
+    return np.frombuffer(arr.buffers()[1], dtype, count=n, offset=dtype.itemsize * arr.offset)
+
+
 def _fixed(values: np.ndarray, width: int) -> pa.Array:
-    flat = pa.array(np.ascontiguousarray(values, dtype=np.float64).reshape(-1))
-    return pa.FixedSizeListArray.from_arrays(flat, width)
+    return pa.FixedSizeListArray.from_arrays(_to_arrow(np.asarray(values, np.float64), pa.float64()), width)
 
 
 def make_table(name: str, columns: dict[str, Any], **meta: str) -> pa.Table:
@@ -78,7 +123,7 @@ def make_table(name: str, columns: dict[str, Any], **meta: str) -> pa.Table:
         if pa.types.is_fixed_size_list(f.type):
             arrays.append(_fixed(np.asarray(v), f.type.list_size))
         else:
-            arrays.append(pa.array(v, type=f.type))
+            arrays.append(_to_arrow(v, f.type))
     md = {"longdpm.schema": name, "longdpm.schema_version": SCHEMA_VERSION, "longdpm.convention": convention, **meta}
     return pa.Table.from_arrays(arrays, schema=schema).replace_schema_metadata(md)
 
@@ -108,8 +153,8 @@ def column(table: pa.Table, name: str) -> np.ndarray:
     """A column as numpy; fixed-size list columns come back as (N, k)."""
     col = table.column(name).combine_chunks()
     if pa.types.is_fixed_size_list(col.type):
-        return col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), col.type.list_size)
-    return col.to_numpy(zero_copy_only=False)
+        return _to_numpy(col.flatten()).reshape(len(col), col.type.list_size)
+    return _to_numpy(col)
 
 
 def pose_columns(T: np.ndarray) -> dict[str, np.ndarray]:
