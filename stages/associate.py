@@ -155,8 +155,8 @@ def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, c
                    depth_a: np.ndarray, depth_b_own: np.ndarray, shared_in_a: np.ndarray, S_a_b: Sim3,
                    hw: tuple[int, int], p: AssociateParams) -> PairAssociation:
     """Seeding and association of one pair, no I/O: the reference-row tracks over the overlap, (P, T, 3) in each
-    chunk's own frame, their confidences (P, T) and own depths (P,), chunk a's map of the overlap's first frame
-    (P, 3), register's S_a_b and the image size."""
+    chunk's own frame, their confidences (P, T) (float32 or float64; computed in float64) and own depths (P,),
+    chunk a's map of the overlap's first frame (P, 3), register's S_a_b and the image size."""
     shared = p.method == "shared-frame"
     p_b = p.model_copy(update={"max_seeds": p.max_seeds_b}) if shared else p
     # b's seeding on a helper thread while a's seeds are placed in the shared frame (numpy and the KD-tree
@@ -168,7 +168,8 @@ def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, c
             q, seen = place_in_shared_frame(tr_a[ia, 0], shared_in_a, p.ray_noise_ratio, p.shared_gate_rel,
                                             p.occlusion_rel)
         ib, rb, moving_b = side_b.result()
-    tr_b = S_a_b.apply(tr_b_own[ib].reshape(-1, 3)).reshape(len(ib), *tr_b_own.shape[1:])  # seeds only
+    # seeds only, in float64 (Sim3.apply keeps float32 as float32)
+    tr_b = S_a_b.apply(tr_b_own[ib].astype(np.float64).reshape(-1, 3)).reshape(len(ib), *tr_b_own.shape[1:])
     track_a, track_b = np.ones(len(ia), bool), np.ones(len(ib), bool)
     if shared:
         stride_b = seed_stride(len(moving_b), p.max_seeds_b)
@@ -183,9 +184,9 @@ def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, c
             track_b = (y % s == s // 2) & (x % s == s // 2)
             track_b[m.ib] = True
     else:
-        m = associate_seeds(tr_a[ia], tr_b, depth_a[ia], depth_b_own[ib] * S_a_b.scale, ra, rb,
-                            shared_in_a if p.shared_frame_prior else None, S_a_b.apply(tr_b_own[:, 0]), p,
-                            p.ray_noise_ratio)
+        m = associate_seeds(tr_a[ia].astype(np.float64), tr_b, depth_a[ia], depth_b_own[ib] * S_a_b.scale, ra, rb,
+                            shared_in_a if p.shared_frame_prior else None,
+                            S_a_b.apply(tr_b_own[:, 0].astype(np.float64)), p, p.ray_noise_ratio)
     return PairAssociation(ia, ra, ib, rb, moving_b, seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m,
                            track_a, track_b)
 
@@ -235,10 +236,11 @@ class AssociateStage(Stage):
                                 {(sa, t) for t in [sa, *times]} | {(sb, sb)})
         maps_b = read_pointmaps(ctx.input("predict", f"chunk-{b:05d}", "pointmaps.mcap"), {(sb, t) for t in times})
         H, W = maps_a[(sa, sa)][1].shape
-        tr_a = np.stack([maps_a[(sa, t)][0].reshape(-1, 3) for t in times], axis=1, dtype=np.float64)
-        tr_b_own = np.stack([maps_b[(sb, t)][0].reshape(-1, 3) for t in times], axis=1, dtype=np.float64)
-        conf_a = np.stack([maps_a[(sa, t)][1].reshape(-1) for t in times], axis=1, dtype=np.float64)
-        conf_b = np.stack([maps_b[(sb, t)][1].reshape(-1) for t in times], axis=1, dtype=np.float64)
+        # float32 as decoded (half the bytes of float64): associate_pair computes in float64
+        tr_a = np.stack([maps_a[(sa, t)][0].reshape(-1, 3) for t in times], axis=1)
+        tr_b_own = np.stack([maps_b[(sb, t)][0].reshape(-1, 3) for t in times], axis=1)
+        conf_a = np.stack([maps_a[(sa, t)][1].reshape(-1) for t in times], axis=1)
+        conf_b = np.stack([maps_b[(sb, t)][1].reshape(-1) for t in times], axis=1)
         depth_a, depth_b_own = _own_depth(maps_a[(sa, sa)][0]), _own_depth(maps_b[(sb, sb)][0])
         sp = associate_pair(tr_a, tr_b_own, conf_a, conf_b, depth_a, depth_b_own,
                             maps_a[(sb, sb)][0].reshape(-1, 3), S_static, (H, W), p)
@@ -250,10 +252,10 @@ class AssociateStage(Stage):
             frames, _, T, _ = read_cameras(ctx.input("predict", f"chunk-{c:05d}", "cameras.parquet"))
             row = {int(f): j for j, f in enumerate(frames)}
             cams[c] = T[[row[t] for t in times], :3, 3]
-        w = np.sqrt(conf_a[pa] * conf_b[pb])
+        w = np.sqrt(conf_a[pa].astype(np.float64) * conf_b[pb])
         unit = float(np.median(depth_a[depth_a > 0])) if (depth_a > 0).any() else 1.0
-        r = refine_alignment(S_static, tr_a[pa], tr_b_own[pb], w, ra[m.ia], cams[a], cams[b], mode=p.refine,
-                             lambda_cam=p.lambda_cam, min_matches=p.refine_min_matches,
+        r = refine_alignment(S_static, tr_a[pa].astype(np.float64), tr_b_own[pb].astype(np.float64), w, ra[m.ia],
+                             cams[a], cams[b], mode=p.refine, lambda_cam=p.lambda_cam, min_matches=p.refine_min_matches,
                              min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel, margin=p.refine_margin,
                              unit=unit)
         if r.used:

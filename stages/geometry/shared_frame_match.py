@@ -29,6 +29,7 @@ from scipy.spatial import cKDTree
 
 from stages.geometry.tracklet_priors import ray_compress
 from stages.geometry.tracklets import Association, assign_one_to_one, direction_cue
+from stages.geometry.vectors import finite_rows
 
 __all__ = ["associate_through_shared_frame", "place_in_shared_frame"]
 
@@ -40,7 +41,7 @@ def place_in_shared_frame(x_h: np.ndarray, shared_in_a: np.ndarray, kappa: float
     within ``gate_rel`` x depth and not hidden behind q' by more than ``occlusion_rel``. Returns (q' (n,) int64,
     seen (n,) bool); q' is -1 where a's map of h has no valid pixel."""
     x = np.asarray(x_h, np.float64)
-    valid = np.flatnonzero(np.isfinite(shared_in_a).all(axis=1))
+    valid = np.flatnonzero(finite_rows(shared_in_a))
     if len(x) == 0 or valid.size == 0:
         return np.full(len(x), -1, np.int64), np.zeros(len(x), bool)
     depth = np.linalg.norm(x, axis=1)
@@ -70,7 +71,7 @@ def associate_through_shared_frame(tr_a: np.ndarray, shared_in_a: np.ndarray, tr
     """
     xa, xb = np.asarray(tr_a, np.float64), np.asarray(tr_b, np.float64)
     na_, nb_ = len(xa), len(xb)
-    valid = np.flatnonzero(np.isfinite(shared_in_a).all(axis=1))
+    valid = np.flatnonzero(finite_rows(shared_in_a))
     if na_ == 0 or nb_ == 0 or valid.size == 0:
         z = np.zeros(0)
         return Association(np.zeros(0, np.int64), np.zeros(0, np.int64), z, z, z, np.zeros((0, 3)), 0, 0, 0)

@@ -12,6 +12,8 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from stages.geometry.vectors import finite_rows
+
 
 def ray_compress(x: np.ndarray, ref: float, kappa: float) -> np.ndarray:
     """Map points (..., 3) around the origin so that distances along the ray shrink by ``kappa`` against lateral ones.
@@ -61,22 +63,24 @@ def blob_area(mask: np.ndarray) -> np.ndarray:
 def seed_side(tracks: np.ndarray, conf: np.ndarray, depth: np.ndarray, hw: tuple[int, int], p, min_region_share: float
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Seeds of one chunk's reference frame over the overlap: (seed pixels (n,), their regions (n,), every moving
-    pixel (k,)). ``tracks`` (P, T, 3) and ``conf`` (P, T) over the overlap, ``depth`` (P,) own depths, all in the
-    chunk's frame; ``p`` the AssociationParams; blobs under ``min_region_share`` of the image seed nothing."""
+    pixel (k,)). ``tracks`` (P, T, 3) and ``conf`` (P, T) over the overlap (float32 or float64; computed in
+    float64), ``depth`` (P,) own depths, all in the chunk's frame; ``p`` the AssociationParams; blobs under ``min_region_share`` of the image seed nothing."""
     from stages.geometry.tracklets import seed_tracklets
 
     H, W = hw
-    # squared displacements by einsum (3x faster than norm on (H*W, T, 3)); a non-finite entry anywhere in a
-    # track makes its largest displacement non-finite, one in the confidences their mean, so those give validity
-    d = tracks[:, 1:] - tracks[:, :1]
-    if d.shape[1]:
-        e = np.einsum("ptk,ptk->pt", d, d)
-        disp2 = e[:, 0].copy()
-        for j in range(1, e.shape[1]):  # column maxima: max(axis=1) over a few columns is 15x slower
-            np.maximum(disp2, e[:, j], out=disp2)
+    # squared displacements in float64 by einsum (3x faster than norm), one time at a time: (P, 3) temporaries
+    # instead of a (P, T, 3) stack, the same bits. A non-finite entry anywhere in a track makes its largest
+    # displacement non-finite, one in the confidences their mean, so those give validity.
+    base = tracks[:, 0].astype(np.float64)
+    if tracks.shape[1] > 1:
+        d = np.empty(base.shape)
+        disp2 = None
+        for j in range(1, tracks.shape[1]):  # running maxima: max(axis=1) over a few columns is 15x slower
+            e = np.einsum("pk,pk->p", np.subtract(tracks[:, j], base, out=d), d)
+            disp2 = e if disp2 is None else np.maximum(disp2, e, out=disp2)
     else:
-        disp2 = np.where(np.isfinite(tracks[:, 0]).all(axis=1), 0.0, np.nan)
-    conf_mean = conf.mean(axis=1)
+        disp2 = np.where(finite_rows(base), 0.0, np.nan)
+    conf_mean = conf.mean(axis=1, dtype=np.float64)
     valid = np.isfinite(disp2) & np.isfinite(conf_mean) & (depth > 0)
     disp_rel = np.where(valid, np.sqrt(disp2) / np.where(depth > 0, depth, 1.0), 0.0)
     idx, region = seed_tracklets(conf_mean.reshape(H, W), disp_rel.reshape(H, W), valid.reshape(H, W), p)

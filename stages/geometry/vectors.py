@@ -20,6 +20,13 @@ def sq_norms(d: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     return s
 
 
+def finite_rows(x: np.ndarray) -> np.ndarray:
+    """(N,) bool: the rows of (N, 3) ``x`` whose three values are finite (column ands: ``isfinite(x).all(axis=1)``
+    over a length-3 axis is several times slower)."""
+    f = np.isfinite(x)
+    return f[:, 0] & f[:, 1] & f[:, 2]
+
+
 def median(x: np.ndarray, overwrite: bool = False) -> float:
     """np.median of a 1-D array via one partition (np.median's two-kth partition is ~8x slower).
 
