@@ -9,11 +9,13 @@ from __future__ import annotations
 import json
 import struct
 import threading
+import zlib
 from pathlib import Path
 from typing import Any, Iterator
 
 from mcap.decoder import DecoderFactory
 from mcap.reader import make_reader
+from mcap.stream_reader import CRCValidationError
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_protobuf.schema import register_schema as register_protobuf_schema
@@ -221,7 +223,7 @@ def chunk_messages(chunk) -> list:
     from mcap.reader import breakup_chunk
     from mcap.records import Message
 
-    return [r for r in breakup_chunk(chunk) if isinstance(r, Message)]
+    return [r for r in breakup_chunk(chunk, validate_crc=True) if isinstance(r, Message)]
 
 
 _ZSTD = threading.local()
@@ -244,6 +246,10 @@ def chunk_payloads(chunk) -> list[memoryview]:
         data = memoryview(chunk.data)
     else:
         return [memoryview(m.data) for m in chunk_messages(chunk)]
+    # zstd stores noise-like data in raw blocks, where a flipped bit decompresses without complaint: the chunk's
+    # CRC (our writer sets it) is what catches it, for 0.3 ms per MB
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=zlib.crc32(data), record=chunk)
     out, pos = [], 0
     while pos + 9 <= len(data):
         opcode, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]

@@ -48,6 +48,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.errors import ArtifactError
+
 MESSAGE_ENCODING = "longdpm.tensor"
 F16_MAX = 65000.0
 QDELTA_EPS = 2.0 ** -9
@@ -311,4 +313,5 @@ def decode_tensor(data: bytes, reference: np.ndarray | None = None, step: np.nda
             idx, wide = _wide(data, off, n, header["wide"], "<u2")
             c.reshape(-1)[idx] = table[wide]
         return c, header
-    raise ValueError(f"unknown longdpm.tensor codec {codec!r}; this file was written by a newer longdpm")
+    raise ArtifactError(f"unknown longdpm.tensor codec {codec!r}: the file was written by a newer longdpm; "
+                        "rerun `longdpm run` with this version to recompute it")

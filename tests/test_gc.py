@@ -206,6 +206,22 @@ def test_gc_user_errors(tmp_path, capsys):
         gc(tmp_path, "nothing")  # type: ignore[arg-type]
 
 
+def test_gc_of_a_damaged_file_names_the_unit_and_changes_nothing(work, capsys):
+    """A map chunk damaged in the middle (the summary intact): one line naming the unit to delete, exit 1."""
+    _log, run = work
+    unit = run / "predict" / "chunk-00000"
+    bad = unit / "pointmaps.mcap"
+    data = bytearray(bad.read_bytes())
+    mid = len(data) // 3
+    data[mid:mid + 4096] = bytes(b ^ 0x5A for b in data[mid:mid + 4096])
+    bad.write_bytes(bytes(data))
+    before = {p.name: p.read_bytes() for p in unit.iterdir()}
+    assert run_cli("gc", run) == 1
+    err = capsys.readouterr().err
+    assert "is corrupt" in err and f"delete {unit}" in err and len(err.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in unit.iterdir()} == before
+
+
 def test_gc_of_a_file_cut_short_names_the_unit_and_changes_nothing(work, capsys):
     """A pointmaps.mcap cut short (a crash, a full disk): one line naming the unit to delete, exit 1; that unit's
     files are left as they are (units before it are pruned, each on its own) and no copy is left behind."""

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
+import json
+import struct
 
 import numpy as np
 import pytest
@@ -88,8 +91,13 @@ def test_rays_error_bound(depth, lateral, seed):
     slack = 2e-6 * (np.linalg.norm(P, axis=-1) + np.linalg.norm(T[:3, 3]) + np.linalg.norm(X, axis=-1))
     if header.get("codec") == "rays":
         assert np.all(err <= 2.0 ** -11 * (2 * X[..., 2] + np.linalg.norm(X, axis=-1)) + slack)
-    else:  # a depth outside float16's normal range: the map is stored f16s (or raw beyond float16)
-        assert X[..., 2].min() <= 2.0 ** -14 or X[..., 2].max() > 65000
+    else:  # a depth outside float16's normal range, or lateral steps beyond int16: stored f16s (or raw)
+        H, W = P.shape[:2]
+        u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
+        on_ray = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+        with np.errstate(all="ignore"):
+            steps = np.abs(X[..., :2] / X[..., 2:] - on_ray[..., :2]) / 2.0 ** -10
+        assert X[..., 2].min() <= 2.0 ** -14 or X[..., 2].max() > 65000 or steps.max() > 32767 - 1
         assert np.all(np.abs(y - P) <= 2.0 ** -11 * np.abs(P) + 2.0 ** -25)  # raw: exact
 
 
@@ -153,6 +161,14 @@ def test_static_pixels_store_zero_steps_and_compress():
     assert read_header(data)[0]["codec"] in ("qdelta", "qdelta8")
     raw = encode_tensor(x)
     assert len(zstandard.compress(data)) < 0.05 * len(zstandard.compress(raw))
+
+
+def test_a_codec_from_a_newer_version_is_a_clear_artifact_error():
+    data = encode_f16(np.ones((2, 2, 3), np.float32))
+    header, off = read_header(data)
+    other = json.dumps({**header, "codec": "f8z"}).encode()
+    with pytest.raises(ArtifactError, match="unknown longdpm.tensor codec 'f8z'.*newer longdpm"):
+        decode_tensor(struct.pack("<I", len(other)) + other + bytes(data[off:]))
 
 
 def test_qdelta_needs_its_reference_and_raw_is_unchanged():
@@ -308,7 +324,7 @@ def test_written_maps_read_back_within_their_codecs_bounds(tmp_path, encoding):
     from mcap.reader import make_reader
 
     from schemas import topics
-    from stages.io.pointmaps import read_pointmaps, write_prediction
+    from stages.io.pointmaps import open_index, read_pointmaps, write_prediction
     from stages.predictors.base import ChunkInput, ChunkPrediction
 
     S, H, W = 3, 24, 32
@@ -383,6 +399,27 @@ def test_written_maps_read_back_within_their_codecs_bounds(tmp_path, encoding):
     with pytest.raises(ArtifactError, match="cut short"):
         with ThreadPoolExecutor(1) as pool:
             read_rows(cut, {0: [0]}, keep, pool)
+    # a damaged map (a bit flip, a disk error; the summary intact) names the map and the unit to delete
+    bad = tmp_path / "bad" / "pointmaps.mcap"
+    bad.parent.mkdir()
+    with open(tmp_path / "p.mcap", "rb") as fh:
+        index, offsets = open_index(fh, tmp_path / "p.mcap")
+        fh.seek(0)
+        chunks = {c.chunk_start_offset: c for c in make_reader(fh).get_summary().chunk_indexes}
+    n = next(n for kind, i, t, _lt, n in index if (kind, i, t) == ("points", 1, 2))
+    c = chunks[offsets[n]]
+    data = bytearray((tmp_path / "p.mcap").read_bytes())
+    mid = c.chunk_start_offset + c.chunk_length // 2
+    data[mid:mid + 64] = bytes(b ^ 0x5A for b in data[mid:mid + 64])
+    bad.write_bytes(bytes(data))
+    with pytest.raises(ArtifactError, match=r"bad/pointmaps.mcap is corrupt \(points P_1\(2\): .*\); delete .*bad "
+                                            r"and rerun `longdpm run`"):
+        read_pointmaps(bad)
+    with pytest.raises(ArtifactError, match=r"is corrupt \(points P_1\(2\)"):
+        with ThreadPoolExecutor(1) as pool:
+            [f.result() for f in read_rows(bad, {1: [1, 2]}, keep, pool).values()]
+    other = next(k for k in pairs if k[0] != 1)
+    assert read_pointmaps(bad, {other}).keys() == {other}  # the other maps still read
 
 
 @pytest.mark.parametrize("compression", ["zstd", "none"])
@@ -415,6 +452,12 @@ def test_chunk_payloads_are_the_messages_data(tmp_path, compression, per_message
             got = [bytes(v) for v in chunk_payloads(record)]
             assert got == [m.data for m in chunk_messages(record)]
             seen += len(got)
+            if compression == "none":  # a flipped byte decompresses (as in a zstd raw block): the CRC catches it
+                from mcap.stream_reader import CRCValidationError
+                data = bytearray(record.data)
+                data[len(data) // 2] ^= 1
+                with pytest.raises(CRCValidationError):
+                    chunk_payloads(dataclasses.replace(record, data=bytes(data)))
     assert seen == 10 and len(offsets) == (10 if per_message else 1)
     cut = tmp_path / "cut.mcap"  # no footer: None (the pointmaps readers then say the file is cut short)
     cut.write_bytes(path.read_bytes()[:-20])

@@ -140,7 +140,7 @@ def _prune_pointmaps(store: RunStore, unit: str, m: Manifest, keep: set[tuple[in
     Order: the pruned copy is written beside the file, then the manifest is marked, then the copy replaces the
     file. A crash between the last two leaves a marked unit with its full file (safe: it is only recomputed
     sooner than needed); the next gc finishes the job."""
-    from stages.io.pointmaps import INDEX_METADATA, LAYOUT_VERSION, open_index
+    from stages.io.pointmaps import INDEX_METADATA, LAYOUT_VERSION, UNREADABLE, corrupt, open_index
 
     path = store.unit_dir("predict", unit) / "pointmaps.mcap"
     for old in path.parent.glob(f".{path.name}.*.tmp"):
@@ -162,7 +162,11 @@ def _prune_pointmaps(store: RunStore, unit: str, m: Manifest, keep: set[tuple[in
                                     chunk_per_message=True) as w:
                 ordinal = 0
                 for offset in offsets:
-                    for msg in read_chunk_messages(fh, offset):
+                    try:
+                        messages = read_chunk_messages(fh, offset)
+                    except UNREADABLE as e:
+                        raise corrupt(path, f"the chunk at byte {offset}", e) from e
+                    for msg in messages:
                         entry = by_ordinal.get(ordinal)
                         ordinal += 1
                         if entry is None:

@@ -14,6 +14,7 @@ maps decompresses those k (plus the P_i(i) references of the qdelta ones) and no
 from __future__ import annotations
 
 import json
+import struct
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -22,6 +23,8 @@ from pathlib import Path
 from typing import Literal, get_args
 
 import numpy as np
+import zstandard
+from mcap.exceptions import McapError
 
 from pipeline.errors import ArtifactError
 from schemas import foxglove as fx
@@ -152,6 +155,13 @@ def write_prediction(path: Path, table_path: Path, chunk: ChunkInput, pred: Chun
         "rotation": pred.T_chunk_cam[:, :3, :3].reshape(-1, 9), "K": pred.K.reshape(-1, 9)}, frame=frame_id))
 
 
+def corrupt(path: Path, what: str, exc: BaseException) -> ArtifactError:
+    """The one-line error for a pointmaps.mcap whose record ``what`` does not read back (a bit flip, a disk
+    error): the unit to delete and recompute."""
+    return ArtifactError(f"{path} is corrupt ({what}: {type(exc).__name__}: {exc}); delete {path.parent} and rerun "
+                         "`longdpm run` to recompute it")
+
+
 def read_index(reader, path: Path) -> list[tuple[str, int, int, int, int]]:
     return _parse_index(read_metadata(reader, INDEX_METADATA), path)
 
@@ -194,13 +204,17 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
         sources = list(dict.fromkeys(i for i, _ in keys))
 
         def jobs(tasks, refs=None, steps=None):
-            """(compressed record, reference, step) per (source, target, kind), read on the caller's thread."""
+            """(name, compressed record, reference, step) per (source, target, kind), read on the caller's
+            thread."""
             for i, t, kind in tasks:
                 ref = refs[i] if kind == "points" and i != t else None
-                yield (read_chunk(fh, offsets[where[(kind, i, t)]]), ref, None if ref is None else steps[i])
+                name = f"{kind} P_{i}({t})"
+                yield name, _read_record(fh, offsets[where[(kind, i, t)]], path, name), ref, \
+                    None if ref is None else steps[i]
 
         def decode(job) -> np.ndarray:
-            return _decode_record(*job)
+            name, *args = job
+            return _decode_record(*args, path=path, name=name)
 
         # the file is read on this thread; zstd and numpy (which release the GIL) decode on DECODE_THREADS
         with ThreadPoolExecutor(DECODE_THREADS) as pool:
@@ -212,11 +226,26 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
                 for i, t in keys}
 
 
+UNREADABLE = (ValueError, KeyError, IndexError, EOFError, struct.error, zstandard.ZstdError, McapError)
+"""What a damaged record raises while it is read or decoded (unknown codecs are an ArtifactError already)."""
+
+
+def _read_record(fh, offset: int, path: Path, name: str):
+    try:
+        return read_chunk(fh, offset)
+    except UNREADABLE as e:
+        raise corrupt(path, name, e) from e
+
+
 def _decode_record(record, reference: np.ndarray | None = None, step: np.ndarray | None = None,
-                   out: np.ndarray | None = None) -> np.ndarray:
-    """The array of a one-map Chunk record (``decode_tensor``'s reference, step and out)."""
-    (data,) = chunk_payloads(record)
-    return decode_tensor(data, reference, step, out)[0]
+                   out: np.ndarray | None = None, *, path: Path, name: str) -> np.ndarray:
+    """The array of a one-map Chunk record (``decode_tensor``'s reference, step and out); ``name`` the map, for
+    the error a damaged record gives."""
+    try:
+        (data,) = chunk_payloads(record)
+        return decode_tensor(data, reference, step, out)[0]
+    except UNREADABLE as e:
+        raise corrupt(path, name, e) from e
 
 
 _SCRATCH = threading.local()
@@ -249,18 +278,22 @@ def read_rows(path: Path, rows: dict[int, list[int]], reduce: Callable[[dict, in
             n = where.get((kind, i, t))
             if n is None:
                 raise ArtifactError(f"{path} has no {kind} P_{i}({t}); rerun `longdpm run` to recompute predict")
-            return read_chunk(fh, offsets[n])
+            return _read_record(fh, offsets[n], path, f"{kind} P_{i}({t})")
 
         def job(i: int, targets: list[int], points: list, conf: list):
-            ref = _decode_record(points[targets.index(i)])
+            def at(t, kind):
+                return {"path": path, "name": f"{kind} P_{i}({t})"}
+
+            ref = _decode_record(points[targets.index(i)], **at(i, "points"))
             step = qdelta_step(ref, QDELTA_EPS) if len(targets) > 1 else None
             pool_p, pool_c = _buffers(len(targets) - 1, ref.shape), _buffers(len(targets) - 1, ref.shape[:2])
             row, j = {}, 0
             for t, pr, cr in zip(targets, points, conf):
                 if t == i:
-                    row[t] = ref, _decode_record(cr)
+                    row[t] = ref, _decode_record(cr, **at(t, "confidence"))
                 else:
-                    row[t] = _decode_record(pr, ref, step, pool_p[j]), _decode_record(cr, out=pool_c[j])
+                    row[t] = (_decode_record(pr, ref, step, pool_p[j], **at(t, "points")),
+                              _decode_record(cr, out=pool_c[j], **at(t, "confidence")))
                     j += 1
             return reduce(row, i)
 
