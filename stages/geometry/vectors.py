@@ -20,6 +20,15 @@ def sq_norms(d: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     return s
 
 
+def norms(x: np.ndarray) -> np.ndarray:
+    """(...,) Euclidean norms of (..., 3) vectors, the bits of ``np.linalg.norm(x, axis=-1)`` (the same products
+    added in the same order) in a fifth of its time: a reduction over a length-3 axis is slow."""
+    s = x[..., 0] * x[..., 0]
+    s += x[..., 1] * x[..., 1]
+    s += x[..., 2] * x[..., 2]
+    return np.sqrt(s, out=s)
+
+
 def finite_rows(x: np.ndarray) -> np.ndarray:
     """(N,) bool: the rows of (N, 3) ``x`` whose three values are finite (column ands: ``isfinite(x).all(axis=1)``
     over a length-3 axis is several times slower)."""
