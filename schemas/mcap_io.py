@@ -247,7 +247,7 @@ def chunk_payloads(chunk) -> list[memoryview]:
     else:
         return [memoryview(m.data) for m in chunk_messages(chunk)]
     # zstd stores noise-like data in raw blocks, where a flipped bit decompresses without complaint: the chunk's
-    # CRC (our writer sets it) is what catches it, for 0.3 ms per MB
+    # CRC (our writer sets it) is what catches it, for 0.3-0.8 ms per decompressed MB
     if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
         raise CRCValidationError(expected=chunk.uncompressed_crc, actual=zlib.crc32(data), record=chunk)
     out, pos = [], 0

@@ -209,8 +209,8 @@ def read_pointmaps(path: Path, pairs: set[tuple[int, int]] | None = None,
             for i, t, kind in tasks:
                 ref = refs[i] if kind == "points" and i != t else None
                 name = f"{kind} P_{i}({t})"
-                yield name, _read_record(fh, offsets[where[(kind, i, t)]], path, name), ref, \
-                    None if ref is None else steps[i]
+                record = _read_record(fh, offsets[where[(kind, i, t)]], path, name)
+                yield name, record, ref, None if ref is None else steps[i]
 
         def decode(job) -> np.ndarray:
             name, *args = job
