@@ -62,8 +62,8 @@ SCHEMAS: dict[str, tuple[pa.Schema, str]] = {
 }
 
 
-# numpy <-> Arrow through buffers, not pa.array / Array.to_numpy: pyarrow imports pandas on their first call, 0.35 s
-# of every process (a single-stage rerun, each Dask worker) that reads or writes a table
+# numpy <-> Arrow through buffers, not pa.array / Array.to_numpy: pyarrow imports pandas on their first call, 0.4-0.5
+# s of every process (a single-stage rerun, each Dask worker) that reads or writes a table
 _NUMERIC = {pa.int8(): np.int8, pa.int32(): np.int32, pa.int64(): np.int64, pa.float32(): np.float32,
             pa.float64(): np.float64}
 

@@ -88,9 +88,10 @@ import sys, numpy as np
 sys.path.insert(0, {str(ROOT)!r})
 from schemas.tables import make_table, write_table, read_table, column, SCHEMAS
 p = {str(tmp_path / "t.parquet")!r}
-write_table(p, make_table("refinement", {{"pair": [0], "register_fallback_level": [0], "register_fallback_reason": ["ok"],
-    "refine": ["auto"], "used": [True], "reason": ["r"], "n_matches": [1], "n_regions": [1], "heldout_static": [0.1],
-    "heldout_refined": [0.1], "scale": [1.0], "quat_xyzw": np.array([[0, 0, 0, 1.0]]), "translation": np.zeros((1, 3))}}))
+write_table(p, make_table("refinement", {{"pair": [0], "register_fallback_level": [0],
+    "register_fallback_reason": ["ok"], "refine": ["auto"], "used": [True], "reason": ["r"], "n_matches": [1],
+    "n_regions": [1], "heldout_static": [0.1], "heldout_refined": [0.1], "scale": [1.0],
+    "quat_xyzw": np.array([[0, 0, 0, 1.0]]), "translation": np.zeros((1, 3))}}))
 t = read_table(p, "refinement")
 [column(t, f.name) for f in SCHEMAS["refinement"][0]]
 print("pandas" in sys.modules)

@@ -64,7 +64,8 @@ def seed_side(tracks: np.ndarray, conf: np.ndarray, depth: np.ndarray, hw: tuple
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Seeds of one chunk's reference frame over the overlap: (seed pixels (n,), their regions (n,), every moving
     pixel (k,)). ``tracks`` (P, T, 3) and ``conf`` (P, T) over the overlap (float32 or float64; computed in
-    float64), ``depth`` (P,) own depths, all in the chunk's frame; ``p`` the AssociationParams; blobs under ``min_region_share`` of the image seed nothing."""
+    float64), ``depth`` (P,) own depths, all in the chunk's frame; ``p`` the AssociationParams; blobs under
+    ``min_region_share`` of the image seed nothing."""
     from stages.geometry.tracklets import seed_tracklets
 
     H, W = hw
