@@ -34,6 +34,7 @@ from schemas.tables import column, make_table, pose_columns, read_table, write_t
 from stages.associate import local_track_id
 from stages.geometry.continuation import TrackAssembler
 from stages.geometry.fusion import chain_to_world, frame_owner, still_pixels
+from stages.geometry.vectors import all3, finite_rows
 from stages.io.transforms import read_sim3s
 
 
@@ -191,12 +192,6 @@ class FuseStage(Stage):
         w.protobuf(topics.WORLD_STATIC_MAP, fx.point_cloud(pts, rgb, WORLD_FRAME, lt0), lt0)
 
 
-def _all3(flags: np.ndarray) -> np.ndarray:
-    """(N,) rows of an (N, 3) bool array that are all True (column ands: several times faster than
-    ``all(axis=1)`` over a length-3 axis)."""
-    return flags[:, 0] & flags[:, 1] & flags[:, 2]
-
-
 class VoxelMap:
     """Accumulated static points of every chunk's reference frame, one point per voxel, at most ``limit``."""
 
@@ -216,14 +211,14 @@ class VoxelMap:
         pts0 = P0.reshape(-1, 3).astype(np.float64)
         depth = np.maximum(pts0[:, 2], 1e-9)
         conf = C0.reshape(-1)
-        ok = (_all3(np.isfinite(P0.reshape(-1, 3))) & still_pixels([P for P, _ in ref], (self.STATIC_REL * depth) ** 2)
+        ok = (finite_rows(P0.reshape(-1, 3)) & still_pixels([P for P, _ in ref], (self.STATIC_REL * depth) ** 2)
               & (conf >= np.median(conf)))
         world = S_world.apply(pts0[ok])
         if self.voxel is None:
             self.voxel = 0.01 * float(np.median(S_world.scale * depth[ok])) if ok.any() else 1.0
         rgb = (frame.rgb.reshape(-1, 3)[ok] if frame is not None else np.full((int(ok.sum()), 3), 200, np.uint8))
         keys = np.floor(world / self.voxel)
-        inside = _all3(np.abs(keys) < self._HALF)
+        inside = all3(np.abs(keys) < self._HALF)
         world, rgb = world[inside], rgb[inside]
         uniq, first = np.unique(self._pack(keys[inside].astype(np.int64)), return_index=True)
         at = np.searchsorted(self._seen, uniq)  # both sorted: a merge, not np.isin's and np.union1d's sorts

@@ -29,11 +29,15 @@ def norms(x: np.ndarray) -> np.ndarray:
     return np.sqrt(s, out=s)
 
 
+def all3(flags: np.ndarray) -> np.ndarray:
+    """(N,) bool: the rows of an (N, 3) bool array that are all True (column ands: ``all(axis=1)`` over a
+    length-3 axis is several times slower)."""
+    return flags[:, 0] & flags[:, 1] & flags[:, 2]
+
+
 def finite_rows(x: np.ndarray) -> np.ndarray:
-    """(N,) bool: the rows of (N, 3) ``x`` whose three values are finite (column ands: ``isfinite(x).all(axis=1)``
-    over a length-3 axis is several times slower)."""
-    f = np.isfinite(x)
-    return f[:, 0] & f[:, 1] & f[:, 2]
+    """(N,) bool: the rows of (N, 3) ``x`` whose three values are finite."""
+    return all3(np.isfinite(x))
 
 
 def median(x: np.ndarray, overwrite: bool = False) -> float:
