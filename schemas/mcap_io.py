@@ -248,8 +248,9 @@ def chunk_payloads(chunk) -> list[memoryview]:
         return [memoryview(m.data) for m in chunk_messages(chunk)]
     # zstd stores noise-like data in raw blocks, where a flipped bit decompresses without complaint: the chunk's
     # CRC (our writer sets it) is what catches it, for 0.3-0.8 ms per decompressed MB
-    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=zlib.crc32(data), record=chunk)
+    crc = zlib.crc32(data) if chunk.uncompressed_crc else 0  # 0: the writer stored no CRC
+    if crc != chunk.uncompressed_crc:
+        raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
     out, pos = [], 0
     while pos + 9 <= len(data):
         opcode, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
