@@ -18,7 +18,7 @@ from schemas.frames import chunk_frame
 from schemas.mcap_io import McapArtifactWriter
 from schemas.pairs import overlap
 from schemas.tables import make_table, write_table
-from stages.geometry.overlap_registration import STATIC_METHODS, PairRegistration, RegistrationParams, register_tracks
+from stages.geometry.overlap_registration import PairRegistration, RegistrationParams, register_tracks, track_times
 from stages.geometry.sim3 import Sim3
 from stages.geometry.static_anchors import summarise_track
 from stages.io.transforms import read_sim3s
@@ -63,7 +63,7 @@ class RegisterStage(Stage):
         a, b = ctx.index, ctx.index + 1
         lo, hi = overlap(ranges[a], ranges[b])
         shared = list(range(lo, hi + 1))
-        rows = {tau: shared if p.method in STATIC_METHODS else [tau] for tau in shared}
+        rows = {tau: track_times(p.method, shared, tau) for tau in shared}
         cams, pending = {}, {}
         with ThreadPoolExecutor(DECODE_THREADS) as pool:
             for c in (a, b):  # both chunks' rows are decoded and summarised on the pool while the files are read

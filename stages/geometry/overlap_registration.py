@@ -102,11 +102,16 @@ from stages.geometry.static_anchors import TrackSummary, confidence_gate, summar
 from stages.geometry.vectors import as_f32, median, sq_norms
 
 __all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "STATIC_METHODS", "register_pair",
-           "register_tracks"]
+           "register_tracks", "track_times"]
 
 Method = Literal["base-window", "all-pixels", "all-pixels-irls", "static", "static-irls"]
 STATIC_METHODS = ("static", "static-irls")
 """The methods that test each track over the overlap times (eq. 1); the others use each P_tau(tau) alone."""
+
+
+def track_times(method: str, frames: list[int], tau: int) -> list[int]:
+    """The overlap times t whose P_tau(t) the track summary of source frame ``tau`` needs under ``method``."""
+    return list(frames) if method in STATIC_METHODS else [tau]
 
 SPREAD_GRID = 4
 """Anchor spread is measured on a SPREAD_GRID x SPREAD_GRID grid of image cells."""
@@ -375,9 +380,8 @@ def _blend_camera_translation(S: Sim3, T_a: np.ndarray, T_b: np.ndarray, share: 
 def register_pair(ev: OverlapEvidence, params: RegistrationParams) -> PairRegistration:
     """``S_a_b`` for one adjacent chunk pair from its overlap evidence (see the module docstring)."""
     frames = _validate(ev)
-    static = params.method in STATIC_METHODS
-    tracks = [[summarise_track({t: maps[(tau, t)] for t in (frames if static else [tau])}, tau) for tau in frames]
-              for maps in (ev.maps_a, ev.maps_b)]
+    tracks = [[summarise_track({t: maps[(tau, t)] for t in track_times(params.method, frames, tau)}, tau)
+               for tau in frames] for maps in (ev.maps_a, ev.maps_b)]
     return register_tracks(frames, tracks[0], tracks[1], ev.T_a_cam, ev.T_b_cam, params)
 
 
