@@ -98,7 +98,7 @@ from pydantic import Field
 from pipeline.params import StageParams
 from stages.geometry.pose_chain import shared_camera_translation, sim3_from_shared_cameras
 from stages.geometry.sim3 import Sim3, irls_sim3, umeyama_sim3
-from stages.geometry.static_anchors import TrackSummary, confidence_gate, summarise_track
+from stages.geometry.static_anchors import TrackSummary, confidence_gate, rigid, summarise_track
 from stages.geometry.vectors import as_f32, median, sq_norms
 
 __all__ = ["OverlapEvidence", "PairRegistration", "RegistrationParams", "STATIC_METHODS", "register_pair",
@@ -462,13 +462,11 @@ def register_tracks(frames: list[int], tracks_a: list[TrackSummary], tracks_b: l
             level1_reason = (f"single overlap frame {frames[0]}: no rigidity evidence (eq. 1 needs >= 2 shared "
                              "frames)")
         else:
-            g2a, g2b = np.float32(p.gamma_stat * med_a) ** 2, np.float32(p.gamma_stat * med_b) ** 2
-            rigid = np.empty((O, H, W), bool)
-            for j, (tr_a, tr_b) in enumerate(zip(tracks_a, tracks_b)):
-                np.less(tr_a.diameter_sq, g2a, out=rigid[j])
-                rigid[j] &= tr_b.diameter_sq < g2b
-            anchors = confident & rigid
-            supports = confident & ~rigid
+            rigid_ab = np.stack([rigid(tr_a.diameter_sq, p.gamma_stat * med_a)
+                                 & rigid(tr_b.diameter_sq, p.gamma_stat * med_b)
+                                 for tr_a, tr_b in zip(tracks_a, tracks_b)])
+            anchors = confident & rigid_ab
+            supports = confident & ~rigid_ab
             n_anchors, n_supports = int(anchors.sum()), int(supports.sum())
             moved = 100.0 * n_supports / max(n_conf, 1)
             cells = _occupied_cells(anchors)

@@ -14,7 +14,7 @@ import numpy as np
 
 from stages.geometry.vectors import as_f32, median, sq_norms
 
-__all__ = ["TrackSummary", "confidence_gate", "rigidity_mask", "summarise_track", "track_diameter_sq",
+__all__ = ["TrackSummary", "confidence_gate", "rigid", "rigidity_mask", "summarise_track", "track_diameter_sq",
            "UNINFORMATIVE_EXCESS"]
 
 UNINFORMATIVE_EXCESS = 1e-6
@@ -48,9 +48,15 @@ def track_diameter_sq(track: list[np.ndarray]) -> np.ndarray:
     return d2.reshape(H, W)
 
 
+def rigid(diameter_sq: np.ndarray, threshold: float) -> np.ndarray:
+    """Eq. 1 rigidity from a track's squared diameter (:func:`track_diameter_sq`): True where the diameter is
+    below ``threshold``, compared in float32 squares."""
+    return diameter_sq < np.float32(threshold) ** 2
+
+
 def rigidity_mask(track: list[np.ndarray], threshold: float) -> np.ndarray:
     """Eq. 1 rigidity of one source frame: (H, W) True where ``max_{t, t'} ||P(t) - P(t')|| < threshold``."""
-    return track_diameter_sq(track) < np.float32(threshold) ** 2
+    return rigid(track_diameter_sq(track), threshold)
 
 
 def summarise_track(row: dict[int, tuple[np.ndarray, np.ndarray]], tau: int) -> TrackSummary:
