@@ -37,6 +37,18 @@ def test_f16_error_bound(scale, seed):
         assert header.get("codec", "raw") == "raw" and np.array_equal(x, y)
 
 
+def test_f16_decodes_every_bit_pattern_as_numpys_cast():
+    # every float16 pattern (subnormals, infinities, NaN payloads) through the f16s codec's decode
+    codes = np.arange(65536, dtype=np.uint16)
+    payload = encode_tensor(np.zeros(1, np.float32))  # a valid header to swap the codec into
+    header = read_header(payload)[0]
+    header.update(codec="f16s", shape=[65536], dtype="float32")
+    h = json.dumps(header).encode()
+    planes = codes.view(np.uint8).reshape(-1, 2).T.tobytes()  # low bytes, then high bytes
+    y, _ = decode_tensor(struct.pack("<I", len(h)) + h + planes)
+    assert np.array_equal(y.view(np.uint32), codes.view("<f2").astype(np.float32).view(np.uint32))
+
+
 @settings(max_examples=60, deadline=None)
 @given(scale=st.sampled_from([1e-3, 1.0, 40.0, 3e3]), motion=st.sampled_from([0.0, 1e-4, 0.05, 2.0, 100.0]),
        seed=st.integers(0, 2**31 - 1))
