@@ -15,6 +15,7 @@ import time
 import traceback
 from pathlib import Path
 
+from pipeline import allocator
 from pipeline.errors import ConfigError, LongdpmError
 
 DEMO_DIR = "longdpm-demo"
@@ -176,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     # One BLAS thread: the stages' large matrix products are memory-bound, and OpenBLAS's spinning helper
     # threads steal the other core from the next unit (as Dask's nanny does; override by setting it).
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    allocator.tune()
     args = build_parser().parse_args(argv)
     try:
         return int(COMMANDS[args.command](args) or 0)

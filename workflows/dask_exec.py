@@ -14,6 +14,7 @@ import os
 import time
 from typing import Any
 
+from pipeline import allocator
 from pipeline.errors import ConfigError, first_line
 from workflows.units import UnitResult, UnitTask, run_unit
 
@@ -38,16 +39,25 @@ def cuda_devices() -> int:
     return int(torch.cuda.device_count()) if torch.cuda.is_available() else 0
 
 
+def nanny_environ() -> dict[str, str | None]:
+    """The MALLOC_*_ variables each worker starts with (None: not set by the nanny).
+
+    Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in every worker, which turns off glibc's adaptive mmap
+    threshold: each large temporary array is then mapped and unmapped again, and predict ran 1.7x slower in a
+    worker than in-process. Workers get the settings ``longdpm`` itself runs with (``pipeline.allocator``), or,
+    where the user set any MALLOC_*_ variable, the user's, which they inherit."""
+    ours = allocator.environ()
+    users = any(k in os.environ for k in ours)
+    return {k: None if users else v for k, v in ours.items()}
+
+
 def local_cluster(workers: int, gpu_workers: int, dashboard: bool = False):
     """A cluster of ``workers`` single-threaded worker processes on this machine (a LocalCluster with mixed
     resources, which LocalCluster itself cannot give)."""
     import dask
     from distributed import Nanny, Scheduler, SpecCluster
 
-    # Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in every worker, which turns off glibc's adaptive mmap
-    # threshold: each large temporary array is then mapped and unmapped again, and predict ran 1.7x slower in a
-    # worker than in-process. Workers here run with glibc's defaults, like `longdpm run`.
-    dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None})
+    dask.config.set({f"distributed.nanny.pre-spawn-environ.{k}": v for k, v in nanny_environ().items()})
     if workers < 1:
         raise ConfigError(f"--workers {workers}: pass 1 or more")
     if dashboard:

@@ -1,0 +1,60 @@
+"""pipeline.allocator: the malloc settings take effect in a fresh process, yield to the user's, and reach Dask
+workers."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from pipeline import allocator
+from workflows.dask_exec import nanny_environ
+
+# Three 3.2 MB maps (a 518x518 float32 point map each) written and freed, 20 times: with glibc's defaults the
+# freed heap top exceeds its adaptive trim threshold (twice the largest freed mapping) and goes back to the
+# kernel, so each round faults the pages in again; with the settings they are reused.
+MAP_BYTES = 518 * 518 * 3 * 4
+PROBE = """
+import json, resource, sys
+import numpy as np
+from pipeline import allocator
+tuned = allocator.tune() if sys.argv[1] == "tune" else False
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(20):
+    maps = [np.empty(518 * 518 * 3, np.float32) for _ in range(3)]
+    for m in maps:
+        m.fill(1.0)
+    del maps, m
+print(json.dumps({"tuned": tuned, "faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before}))
+"""
+
+
+def probe(mode: str, **env: str) -> dict:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    out = subprocess.run([sys.executable, "-c", PROBE, mode], env={**clean, **env}, check=True,
+                         capture_output=True, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+    return json.loads(out.stdout)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_tuned_process_reuses_large_blocks_instead_of_faulting_them_in_again():
+    plain, tuned = probe("plain"), probe("tune")
+    assert tuned["tuned"] and not plain["tuned"]
+    pages = 3 * MAP_BYTES // 4096
+    assert plain["faults"] > 10 * pages      # faulted in anew round after round
+    assert tuned["faults"] < 3 * pages       # the first round, then reused
+
+
+def test_the_users_malloc_variables_win():
+    assert probe("tune", MALLOC_TRIM_THRESHOLD_="131072")["tuned"] is False
+
+
+def test_dask_workers_get_the_same_settings_or_the_users(monkeypatch):
+    for k in allocator.environ():
+        monkeypatch.delenv(k, raising=False)
+    assert nanny_environ() == allocator.environ()
+    monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")  # inherited by the workers; the nanny adds nothing
+    assert set(nanny_environ().values()) == {None}
