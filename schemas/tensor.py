@@ -258,7 +258,7 @@ def _decode_rays(data, off: int, header: dict[str, Any]) -> np.ndarray:
 @lru_cache(maxsize=1)
 def _f16_table() -> np.ndarray:
     """(65536,) float32 value of every float16 bit pattern, from numpy's own cast (NaN payloads included): one
-    gather decodes a map 2.7x faster than ``astype``, whose float16 loop is not vectorised."""
+    gather decodes a map about 1.8x faster than ``astype``, whose float16 loop is not vectorised."""
     table = np.arange(65536, dtype=np.uint16).view("<f2").astype(np.float32)
     table.flags.writeable = False
     return table

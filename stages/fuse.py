@@ -33,8 +33,8 @@ from schemas.mcap_io import McapArtifactWriter
 from schemas.tables import column, make_table, pose_columns, read_table, write_table
 from stages.associate import local_track_id
 from stages.geometry.continuation import TrackAssembler
-from stages.geometry.fusion import chain_to_world, frame_owner, still_pixels
-from stages.geometry.vectors import all3, finite_rows
+from stages.geometry.fusion import StaticCandidates, chain_to_world, frame_owner, static_candidates
+from stages.geometry.vectors import all3
 from stages.io.transforms import read_sim3s
 
 
@@ -71,7 +71,7 @@ class FuseStage(Stage):
                "world": ArtifactSpec("world.mcap", "mcap", "Foxglove view: clouds, cameras, images, tracks")}
 
     def run(self, ctx: StageContext) -> dict:
-        from stages.io.pointmaps import confidence_image, preview_indices, read_cameras, read_pointmaps
+        from stages.io.pointmaps import DECODE_THREADS, confidence_image, preview_indices, read_cameras, read_rows
         from stages.io.source_log import SourceLog
         from stages.io.tracks import TrackSpill
 
@@ -93,44 +93,60 @@ class FuseStage(Stage):
                         ctx.source.calibration_topic)
         ctx.progress.start("fuse", K_chunks)
 
-        def load(k: int):
-            """Chunk k's cameras, maps (its owned frames' P_i(i), its reference row) and source frames."""
-            mine = np.flatnonzero(owner == k)
+        def load(k: int, static: bool, pool: ThreadPoolExecutor):
+            """Chunk k's cameras, source frames and what fuse takes from its maps, each map row reduced on
+            ``pool`` as it is decoded (only a few rows are in memory at a time): the reference row's tracks at
+            the seeds (and its static-map candidates when ``static``), each owned frame's preview and C_i(i)."""
+            mine = [int(f) for f in np.flatnonzero(owner == k)]
             unit = f"chunk-{k:05d}"
             cam_frames, _, T_chunk_cam, K = read_cameras(ctx.input("predict", unit, "cameras.parquet"))
             s_k, e_k = ranges[k]
-            maps = read_pointmaps(ctx.input("predict", unit, "pointmaps.mcap"),
-                                  {(int(f), int(f)) for f in mine} | {(s_k, t) for t in range(s_k, e_k + 1)})
-            # from s_k, not the first owned frame: the static map takes the reference frame's colours
-            src = {f.log_time_ns: f for f in log.read_frames(int(times[s_k]), int(times[mine[-1]]), depth=False)}
-            return mine, cam_frames, T_chunk_cam, K, maps, src
+            S, nodes = S_world[k], seeds[k]
 
-        with McapArtifactWriter(ctx.out / "world.mcap", provenance=ctx.provenance(self.name)) as w, \
-                ThreadPoolExecutor(1) as reader:
-            # chunk k + 1 is read while chunk k is fused: two chunks in memory at most
-            ahead = reader.submit(load, 0)
-            for k in range(K_chunks):
-                mine, cam_frames, T_chunk_cam, K, maps, src = ahead.result()
-                if k + 1 < K_chunks:
-                    ahead = reader.submit(load, k + 1)
-                row = {int(f): j for j, f in enumerate(cam_frames)}
-                s_k, e_k = ranges[k]
-                ref = [maps[(s_k, t)] for t in range(s_k, e_k + 1)]
-                nodes = seeds[k]
-                pos = np.stack([S_world[k].apply(P.reshape(-1, 3)[nodes]) for P, _ in ref], axis=1)
-                conf = np.stack([C.reshape(-1)[nodes] for _, C in ref], axis=1)
-                for done in tracks.add(k, ids[k], pos, conf, links[k - 1] if k else (np.zeros(0, int),) * 2):
-                    spill.add(done)
-                static_map.add_chunk(S_world[k], ref, src.get(int(times[s_k])))
-                for f in mine:
-                    j, lt = row[int(f)], int(times[f])
-                    T_world_cam[f] = S_world[k].apply_to_pose(T_chunk_cam[j])
-                    pts_chunk, conf = maps[(int(f), int(f))]
-                    H, W = conf.shape
-                    idx = preview_indices(H, W, p.preview_points)
+            def reduce(row: dict, i: int) -> dict:
+                out = {}
+                if i == s_k:
+                    ref = [row[t] for t in range(s_k, e_k + 1)]
+                    out["pos"] = np.stack([S.apply(P.reshape(-1, 3)[nodes]) for P, _ in ref], axis=1)
+                    out["conf"] = np.stack([C.reshape(-1)[nodes] for _, C in ref], axis=1)
+                    out["static"] = static_candidates(S, ref, VoxelMap.STATIC_REL) if static else None
+                if i in mine:
+                    pts_chunk, conf = row[i]
+                    idx = preview_indices(*conf.shape, p.preview_points)
                     idx = idx[conf.reshape(-1)[idx] >= p.preview_min_confidence]
                     # Only the preview is mapped: dense world points come from stages.io.world.world_points.
-                    pts = S_world[k].apply(pts_chunk.reshape(-1, 3)[idx]).astype(np.float32)
+                    out["preview"] = idx, S.apply(pts_chunk.reshape(-1, 3)[idx]).astype(np.float32), conf
+                return out
+
+            rows = {s_k: list(range(s_k, e_k + 1)), **{f: [f] for f in mine if f != s_k}}
+            pending = read_rows(ctx.input("predict", unit, "pointmaps.mcap"), rows, reduce, pool)
+            # from s_k, not the first owned frame: the static map takes the reference frame's colours
+            src = {f.log_time_ns: f for f in log.read_frames(int(times[s_k]), int(times[mine[-1]]), depth=False)}
+            return mine, cam_frames, T_chunk_cam, K, {i: f.result() for i, f in pending.items()}, src
+
+        with McapArtifactWriter(ctx.out / "world.mcap", provenance=ctx.provenance(self.name)) as w, \
+                ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(DECODE_THREADS) as pool:
+            # chunk k + 1 is read while chunk k is fused: two chunks' reductions in memory at most
+            ahead = reader.submit(load, 0, not static_map.full, pool)
+            for k in range(K_chunks):
+                mine, cam_frames, T_chunk_cam, K, reduced, src = ahead.result()
+                if k + 1 < K_chunks:
+                    # whether chunk k + 1 needs static candidates is decided before chunk k is merged: at most
+                    # one chunk's are computed for a map that is then full, and the outcome is deterministic
+                    ahead = reader.submit(load, k + 1, not static_map.full, pool)
+                row = {int(f): j for j, f in enumerate(cam_frames)}
+                s_k = ranges[k][0]
+                ref = reduced[s_k]
+                for done in tracks.add(k, ids[k], ref["pos"], ref["conf"],
+                                       links[k - 1] if k else (np.zeros(0, int),) * 2):
+                    spill.add(done)
+                if ref["static"] is not None:
+                    static_map.add(ref["static"], src.get(int(times[s_k])))
+                for f in mine:
+                    j, lt = row[f], int(times[f])
+                    T_world_cam[f] = S_world[k].apply_to_pose(T_chunk_cam[j])
+                    idx, pts, conf = reduced[f]["preview"]
+                    H, W = conf.shape
                     rgb = src[lt].rgb if lt in src else np.full((H, W, 3), 200, np.uint8)
                     w.protobuf(topics.WORLD_CLOUD, fx.point_cloud(pts,
                                                                   rgb.reshape(-1, 3)[idx], WORLD_FRAME, lt), lt)
@@ -192,6 +208,10 @@ class FuseStage(Stage):
         w.protobuf(topics.WORLD_STATIC_MAP, fx.point_cloud(pts, rgb, WORLD_FRAME, lt0), lt0)
 
 
+VOXEL_REL = 0.01
+"""The static map's voxel side: this fraction of the first chunk's median static depth in the world frame."""
+
+
 class VoxelMap:
     """Accumulated static points of every chunk's reference frame, one point per voxel, at most ``limit``."""
 
@@ -204,19 +224,21 @@ class VoxelMap:
         self._pts: list[np.ndarray] = []                     # per chunk, gathered (not views of its arrays)
         self._rgb: list[np.ndarray] = []
 
-    def add_chunk(self, S_world, ref: list, frame) -> None:
-        if self.limit == 0 or len(self._seen) >= self.limit:
+    @property
+    def full(self) -> bool:
+        return self.limit == 0 or len(self._seen) >= self.limit
+
+    def add(self, candidates: StaticCandidates, frame) -> None:
+        """Merge one chunk's candidates (chunks in order: the first point of a voxel stays); ``frame`` is the
+        chunk's reference source frame (colours; None: grey)."""
+        if self.full:
             return
-        P0, C0 = ref[0]
-        pts0 = P0.reshape(-1, 3).astype(np.float64)
-        depth = np.maximum(pts0[:, 2], 1e-9)
-        conf = C0.reshape(-1)
-        ok = (finite_rows(P0.reshape(-1, 3)) & still_pixels([P for P, _ in ref], (self.STATIC_REL * depth) ** 2)
-              & (conf >= np.median(conf)))
-        world = S_world.apply(pts0[ok])
+        world = candidates.points_xyz_world
         if self.voxel is None:
-            self.voxel = 0.01 * float(np.median(S_world.scale * depth[ok])) if ok.any() else 1.0
-        rgb = (frame.rgb.reshape(-1, 3)[ok] if frame is not None else np.full((int(ok.sum()), 3), 200, np.uint8))
+            self.voxel = (VOXEL_REL * float(np.median(candidates.depth_world))
+                          if len(world) else 1.0)
+        rgb = (frame.rgb.reshape(-1, 3)[candidates.pixel] if frame is not None
+               else np.full((len(world), 3), 200, np.uint8))
         keys = np.floor(world / self.voxel)
         inside = all3(np.abs(keys) < self._HALF)
         world, rgb = world[inside], rgb[inside]

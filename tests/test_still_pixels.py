@@ -1,4 +1,5 @@
-"""fuse's static test: the float32 pass with a float64 fallback gives the float64 answer for every pixel."""
+"""fuse's static test: the float32 pass with a float64 fallback gives the float64 answer for every pixel; the
+static-map candidates it selects."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from stages.geometry.fusion import STILL_MARGIN, still_pixels
+from stages.geometry.fusion import STILL_MARGIN, static_candidates, still_pixels
+from stages.geometry.sim3 import Sim3
 
 
 def reference(track: list[np.ndarray], threshold2: np.ndarray) -> np.ndarray:
@@ -52,3 +54,24 @@ def test_still_pixels_matches_float64(seed, scale, frames):
 def test_still_pixels_of_one_map_is_everywhere_still():
     base = np.ones((5, 7, 3), np.float32)
     assert still_pixels([base], np.full(35, 1e-6)).all()
+
+
+def test_static_candidates_are_the_finite_confident_still_pixels_in_the_world_frame():
+    rng = np.random.default_rng(3)
+    H, W = 6, 8
+    P0 = np.dstack([rng.uniform(-1, 1, (H, W)), rng.uniform(-1, 1, (H, W)), rng.uniform(2, 4, (H, W))]).astype(np.float32)
+    C = np.tile(np.linspace(1, 5, W, dtype=np.float32), (H, 1))  # columns 4.. reach the median
+    moving = np.zeros((H, W), bool)
+    moving[1, 5] = moving[4, 6] = True
+    later = P0.copy()
+    later[moving] += np.array([0.0, 0.0, 0.5], np.float32)  # 0.5 > 0.01 x depth; the rest stays put
+    P0_nan = P0.copy()
+    P0_nan[2, 7] = np.nan
+    ref = [(P0_nan, C), (later, C), (P0.copy(), C)]
+    S = Sim3(2.0, np.eye(3), np.array([1.0, 0.0, 0.0]))
+    c = static_candidates(S, ref, 0.01)
+    want = (C >= np.median(C)) & ~moving
+    want[2, 7] = False
+    np.testing.assert_array_equal(c.pixel, np.flatnonzero(want))
+    np.testing.assert_allclose(c.points_xyz_world, 2.0 * P0.reshape(-1, 3)[c.pixel].astype(np.float64) + [1, 0, 0])
+    np.testing.assert_allclose(c.depth_world, 2.0 * P0.reshape(-1, 3)[c.pixel, 2])

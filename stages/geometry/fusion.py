@@ -1,12 +1,14 @@
 """Chaining pairwise similarities into chunk-to-world transforms, picking which chunk places each frame, and the
-static test of the fused static map."""
+static test and candidates of the fused static map."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from stages.geometry.sim3 import Sim3
-from stages.geometry.vectors import sq_norms
+from stages.geometry.vectors import finite_rows, sq_norms
 
 
 def chain_to_world(S_a_b: list[Sim3]) -> list[Sim3]:
@@ -62,3 +64,28 @@ def still_pixels(track: list[np.ndarray], threshold2: np.ndarray) -> np.ndarray:
             np.maximum(moved64, np.einsum("ij,ij->i", d, d), out=moved64)
         sure_still[near] = moved64 < threshold2[near]
     return sure_still
+
+
+@dataclass
+class StaticCandidates:
+    """A chunk's static-map candidates: its reference frame's confident still pixels."""
+
+    pixel: np.ndarray
+    """(n,) flat pixel indices of the reference frame."""
+    points_xyz_world: np.ndarray
+    """(n, 3) float64."""
+    depth_world: np.ndarray
+    """(n,) their depths in camera s_k times the chunk's world scale (the first chunk's set the voxel size)."""
+
+
+def static_candidates(S_world: Sim3, ref: list, static_rel: float) -> StaticCandidates:
+    """The reference row ``ref`` ([(P_s(t) (H, W, 3), C_s(t) (H, W))] for the chunk's t, P_s(s) first): pixels
+    that are finite, move less than ``static_rel`` x depth over the chunk and have at least the median
+    confidence (pure compute)."""
+    P0, C0 = ref[0]
+    pts0 = P0.reshape(-1, 3).astype(np.float64)
+    depth = np.maximum(pts0[:, 2], 1e-9)
+    conf = C0.reshape(-1)
+    ok = (finite_rows(P0.reshape(-1, 3)) & still_pixels([P for P, _ in ref], (static_rel * depth) ** 2)
+          & (conf >= np.median(conf)))
+    return StaticCandidates(np.flatnonzero(ok), S_world.apply(pts0[ok]), S_world.scale * depth[ok])
