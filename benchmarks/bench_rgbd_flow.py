@@ -16,7 +16,8 @@ accuracy of the chunk's camera poses against ground truth.
 sets OPENBLAS_NUM_THREADS / OMP_NUM_THREADS before numpy loads, as the pipeline's dask workers do. ``--set``
 overrides ``RgbdFlowParams`` fields (YAML values), e.g. ``--set window_gaps=[]`` times the chained
 frame-to-frame odometry without the window solve, ``--set work_max_side=null`` the log's full resolution.
-``--log`` times the first 16 frames of a log with depth instead (e.g. ``longdpm import sevenscenes``'s 640 x 480;
+``--plain-malloc`` keeps glibc's malloc defaults instead of the settings ``longdpm`` runs with
+(``pipeline.allocator``). ``--log`` times the first 16 frames of a log with depth instead (e.g. ``longdpm import sevenscenes``'s 640 x 480;
 pose errors against its /gt/ camera poses when it has them).
 """
 
@@ -33,6 +34,10 @@ if __name__ == "__main__":  # must happen before numpy is imported
     _n = sys.argv[sys.argv.index("--blas-threads") + 1] if "--blas-threads" in sys.argv else "1"
     if _n != "env":
         os.environ["OPENBLAS_NUM_THREADS"] = os.environ["OMP_NUM_THREADS"] = _n
+    if "--plain-malloc" not in sys.argv:
+        from pipeline import allocator
+
+        allocator.tune()  # as `longdpm` runs the predictor
 
 import numpy as np  # noqa: E402
 
@@ -87,6 +92,7 @@ def main() -> None:
     ap.add_argument("--track-every", type=int, default=PredictParams().track_every,
                     help="dense-tracking rows requested (the predict stage's default)")
     ap.add_argument("--write", action="store_true", help="also time writing the artifacts as the stage does")
+    ap.add_argument("--plain-malloc", action="store_true", help="glibc's malloc defaults, not pipeline.allocator's")
     args = ap.parse_args()
 
     params = rgbd_params(args.set + ([f"dis_preset={args.preset}"] if args.preset is not None else []))
