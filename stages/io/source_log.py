@@ -18,14 +18,12 @@ an :class:`~pipeline.errors.InputError` whose message names the problem and the 
 
 from __future__ import annotations
 
-import base64
 import json
 import struct
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-import cv2
 import numpy as np
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
@@ -34,16 +32,12 @@ from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from pipeline.errors import InputError
+from stages.io.image_messages import (COLOUR_ENCODINGS, COMPRESSED_SCHEMAS, DEPTH_ENCODINGS, RAW_SCHEMAS, colour_array,
+                                      depth_array, field)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 IGNORED_PREFIXES = ("/gt/", "/longdpm/")
-COMPRESSED_SCHEMAS = ("foxglove.CompressedImage", "sensor_msgs/msg/CompressedImage")
-RAW_SCHEMAS = ("foxglove.RawImage", "sensor_msgs/msg/Image")
 CALIBRATION_SCHEMAS = ("foxglove.CameraCalibration", "sensor_msgs/msg/CameraInfo")
-COLOUR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8", "mono8")
-DEPTH_ENCODINGS = ("32FC1", "16UC1")
-_RAW_LAYOUT = {"rgb8": ("u1", 3), "bgr8": ("u1", 3), "rgba8": ("u1", 4), "bgra8": ("u1", 4), "mono8": ("u1", 1),
-               "32FC1": ("f4", 1), "16UC1": ("u2", 1)}
 _MESSAGE_INDEX_OPCODE = 0x07
 _CAL_CACHE_MAX = 4096
 """Decoded calibrations a reader keeps between calls (by log time); beyond that the cache starts again."""
@@ -81,10 +75,6 @@ class _ChannelInfo:
     message_encoding: str
     kind: str | None     # "colour", "depth", "calibration", "empty" (no messages) or None (not usable)
     detail: str          # raw image encoding / compressed format / why unusable, for messages
-
-
-class _Undecodable(Exception):
-    """A payload that is not a valid image / calibration (turned into an InputError with context)."""
 
 
 class SourceLog:
@@ -325,7 +315,7 @@ class SourceLog:
             return _ChannelInfo(**base, kind="empty", detail="")
         try:
             msg = self._decoder(channel.id)(first.data)
-            detail = str(_get(msg, "format" if name in COMPRESSED_SCHEMAS else "encoding"))
+            detail = str(field(msg, "format" if name in COMPRESSED_SCHEMAS else "encoding"))
         except Exception as exc:
             if peek:  # a topic the user named: say why it cannot be used
                 raise self._undecodable(channel.topic, base["schema_name"], first.log_time, exc) from exc
@@ -400,8 +390,8 @@ class SourceLog:
         try:
             msg = self._decoder(info.id)(message.data)
             if info.kind == "depth":
-                return _depth_array(msg, info.schema_name)
-            return _colour_array(msg, info.schema_name)
+                return depth_array(msg, info.schema_name)
+            return colour_array(msg, info.schema_name)
         except InputError:
             raise
         except Exception as exc:
@@ -470,8 +460,8 @@ class SourceLog:
         topic = self.selection.calibration_topic
         try:
             msg = self._decoder(self._channels[topic].id)(message.data)
-            K = np.asarray(_get(msg, "K", "k"), dtype=np.float64).reshape(3, 3)
-            size = (int(_get(msg, "width") or 0), int(_get(msg, "height") or 0))
+            K = np.asarray(field(msg, "K", "k"), dtype=np.float64).reshape(3, 3)
+            size = (int(field(msg, "width") or 0), int(field(msg, "height") or 0))
         except Exception as exc:
             raise self._undecodable(topic, self._channels[topic].schema_name, message.log_time, exc) from exc
         if K[0, 0] <= 0 or K[1, 1] <= 0:
@@ -513,90 +503,6 @@ class SourceLog:
         """Half the median frame period; None (any distance) for a single-frame log."""
         times = self.frame_times()
         return None if len(times) < 2 else int(np.median(np.diff(times)) // 2)
-
-
-# ---------------------------------------------------------------------- payload helpers
-
-
-def _get(msg: Any, *names: str) -> Any:
-    """A field of a decoded message: protobuf / CDR object attribute or JSON dict key (first name present)."""
-    for n in names:
-        if isinstance(msg, dict):
-            if n in msg:
-                return msg[n]
-        elif hasattr(msg, n):
-            return getattr(msg, n)
-    raise _Undecodable(f"no field {'/'.join(names)}")
-
-
-def _has(msg: Any, name: str) -> bool:
-    return name in msg if isinstance(msg, dict) else hasattr(msg, name)
-
-
-def _data(msg: Any) -> bytes:
-    data = _get(msg, "data")
-    if isinstance(data, str):  # JSON encoding: base64
-        return base64.b64decode(data)
-    return bytes(data)
-
-
-def _raw_array(msg: Any) -> tuple[np.ndarray, str]:
-    """(H, W, C) array of a RawImage / sensor_msgs Image honouring ``step`` and ``is_bigendian``."""
-    encoding = str(_get(msg, "encoding"))
-    if encoding not in _RAW_LAYOUT:
-        raise _Undecodable(f"unsupported raw encoding {encoding!r}")
-    code, c = _RAW_LAYOUT[encoding]
-    w, h = int(_get(msg, "width")), int(_get(msg, "height"))
-    big = bool(_get(msg, "is_bigendian")) if _has(msg, "is_bigendian") else False
-    dtype = np.dtype(code).newbyteorder(">" if big else "<")
-    data = _data(msg)
-    step = int(_get(msg, "step") or 0) or w * c * dtype.itemsize
-    if w <= 0 or h <= 0 or step < w * c * dtype.itemsize or len(data) < step * (h - 1) + w * c * dtype.itemsize:
-        raise _Undecodable(f"{len(data)} bytes do not hold a {w}x{h} {encoding} image with step {step}")
-    arr = np.ndarray((h, w, c), dtype=dtype, buffer=data, strides=(step, c * dtype.itemsize, dtype.itemsize))
-    return arr.astype(dtype.newbyteorder("="), copy=True), encoding
-
-
-def _colour_array(msg: Any, schema_name: str) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of a compressed or raw colour image."""
-    if schema_name in COMPRESSED_SCHEMAS:
-        img = cv2.imdecode(np.frombuffer(_data(msg), np.uint8), cv2.IMREAD_COLOR)
-        if img is None:
-            raise _Undecodable(f"OpenCV cannot decode the {_get(msg, 'format')!r} payload")
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)  # the same bytes as img[:, :, ::-1], 10x faster
-    arr, encoding = _raw_array(msg)
-    if encoding == "mono8":
-        return np.repeat(arr, 3, axis=2)
-    rgb = arr[:, :, 2::-1] if encoding.startswith("bgr") else arr[:, :, :3]
-    return np.ascontiguousarray(rgb)
-
-
-def _depth_array(msg: Any, schema_name: str) -> np.ndarray:
-    """(H, W) float32 metres, 0 where invalid (NaN, inf, negative)."""
-    if schema_name in COMPRESSED_SCHEMAS:  # ROS compressed_depth_image_transport: 12-byte header + PNG
-        fmt = str(_get(msg, "format"))
-        data = _data(msg)
-        if "png" not in fmt.lower() or len(data) <= 12:
-            raise _Undecodable(f"unsupported compressedDepth format {fmt!r} (only png)")
-        _, qa, qb = struct.unpack("<iff", data[:12])
-        raw = cv2.imdecode(np.frombuffer(data, np.uint8, offset=12), cv2.IMREAD_UNCHANGED)
-        if raw is None or raw.ndim != 2:
-            raise _Undecodable("the compressedDepth PNG does not decode to one channel")
-        if fmt.split(";")[0].strip() == "32FC1":  # quantised inverse depth
-            with np.errstate(divide="ignore"):
-                depth = np.where(raw > 0, qa / (raw.astype(np.float32) - qb), 0.0)
-        else:
-            depth = raw.astype(np.float32) / 1000.0
-    else:
-        arr, encoding = _raw_array(msg)
-        if encoding not in DEPTH_ENCODINGS:
-            raise _Undecodable(f"{encoding!r} is not a depth encoding")
-        depth = arr[:, :, 0].astype(np.float32)
-        if encoding == "16UC1":
-            depth /= 1000.0
-    depth = np.asarray(depth, dtype=np.float32)
-    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
-    return depth
 
 
 def nearest_index(times: np.ndarray, t: int) -> int | None:
