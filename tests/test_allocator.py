@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -52,9 +53,30 @@ def test_the_users_malloc_variables_win():
     assert probe("tune", MALLOC_TRIM_THRESHOLD_="131072")["tuned"] is False
 
 
+def _worker_malloc_env() -> dict[str, str]:
+    return {k: v for k, v in os.environ.items() if k.startswith("MALLOC_")}
+
+
 def test_dask_workers_get_the_same_settings_or_the_users(monkeypatch):
+    from distributed import Client
+
+    from workflows.dask_exec import local_cluster
+
     for k in allocator.environ():
         monkeypatch.delenv(k, raising=False)
-    assert nanny_environ() == allocator.environ()
+    cluster = local_cluster(1, 0)  # a real worker process, started by its nanny
+    try:
+        with Client(cluster) as client:
+            (seen,) = client.run(_worker_malloc_env).values()
+    finally:
+        cluster.close()
+    assert seen == allocator.environ()  # and not the nanny's own MALLOC_TRIM_THRESHOLD_=65536
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")  # inherited by the workers; the nanny adds nothing
     assert set(nanny_environ().values()) == {None}
+
+
+def test_the_config_for_hand_started_workers_carries_the_same_settings():
+    import yaml
+
+    cfg = yaml.safe_load((Path(__file__).resolve().parents[1] / "workflows/dask/longdpm.yaml").read_text())
+    assert cfg["distributed"]["nanny"]["pre-spawn-environ"] == allocator.environ()
