@@ -104,7 +104,7 @@ class McapArtifactWriter:
 
     def tensor_payload(self, topic: str, payload: bytes, log_time_ns: int) -> int:
         """Add an encoded ``longdpm.tensor`` message; returns its ordinal among this file's messages (with
-        ``chunk_per_message``, message n is in the n-th chunk that holds messages: :func:`message_chunk_offsets`)."""
+        ``chunk_per_message``, message n is in the n-th chunk that holds messages: :func:`summary_offsets`)."""
         if topic not in self._channels:
             self._channels[topic] = self._w.register_channel(topic, TENSOR_ENCODING, 0)
         self._add(topic, payload, log_time_ns)
@@ -139,24 +139,14 @@ def iter_decoded(path: str | Path, topics_: list[str], start_ns: int | None = No
             yield channel.topic, message.log_time, decoded
 
 
-def message_chunk_offsets(reader) -> list[int]:
-    """File offsets of the chunks that hold messages, in write order (a chunk-per-message file's message n is in
-    chunk n); read from the summary only."""
-    summary = reader.get_summary()
-    if summary is None:
-        return []
-    return [ci.chunk_start_offset for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
-            if ci.message_index_offsets]
-
-
 _MAGIC = b"\x89MCAP0\r\n"
 _FOOTER = 1 + 8 + 20  # opcode, record length, summary start, summary offset start, summary crc
 
 
 def summary_offsets(fh) -> tuple[list[int], dict[str, tuple[int, int]]] | None:
     """(file offsets of the chunks that hold messages, in write order; metadata name -> (offset, length)) from
-    the summary section alone, parsed with struct: what :func:`message_chunk_offsets` and :func:`read_metadata`
-    take from the mcap reader, whose field-by-field parse of a few hundred chunk indexes cost 8 ms per file.
+    the summary section alone, parsed with struct: what the mcap reader's summary and :func:`read_metadata`
+    give, whose field-by-field parse of a few hundred chunk indexes cost 8 ms per file.
     None when the file has no footer or summary (it was cut short: a reader that needs the offsets cannot go on)."""
     fh.seek(0, 2)
     size = fh.tell()

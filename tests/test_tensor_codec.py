@@ -439,8 +439,8 @@ def test_written_maps_read_back_within_their_codecs_bounds(tmp_path, encoding):
 def test_chunk_payloads_are_the_messages_data(tmp_path, compression, per_message):
     """The zero-copy payload views equal the mcap library's decoded messages, chunk by chunk, also when a chunk
     holds schema and channel records and several messages."""
-    from schemas.mcap_io import (McapArtifactWriter, chunk_messages, chunk_payloads, message_chunk_offsets,
-                                 metadata_at, open_reader, read_chunk, summary_offsets)
+    from schemas.mcap_io import (McapArtifactWriter, chunk_messages, chunk_payloads, metadata_at, open_reader,
+                                 read_chunk, summary_offsets)
 
     rng = np.random.default_rng(3)
     path = tmp_path / "m.mcap"
@@ -452,7 +452,9 @@ def test_chunk_payloads_are_the_messages_data(tmp_path, compression, per_message
             w.json("/b", {"j": j, "pad": "x" * (j * 100)}, j)
     with open(path, "rb") as fh:
         reader = open_reader(fh)
-        offsets = message_chunk_offsets(reader)
+        # the chunks that hold messages, in write order, as the mcap library reads them from the summary
+        offsets = [ci.chunk_start_offset for ci in sorted(reader.get_summary().chunk_indexes,
+                                                          key=lambda c: c.chunk_start_offset) if ci.message_index_offsets]
         # the struct parse of the summary section finds what the mcap reader finds
         fast_offsets, metadata = summary_offsets(fh)
         assert fast_offsets == offsets
