@@ -35,6 +35,7 @@ def main() -> None:
     from stages.associate import AssociateParams, _own_depth, associate_pair, local_track_id
     from stages.geometry.continuation import TrackAssembler
     from stages.geometry.refine import refine_alignment
+    from stages.geometry.vectors import rows_over_time
     from stages.io.pointmaps import read_cameras, read_pointmaps
     from stages.register import read_pair_sim3
     from stages.synth.writer import synthesize
@@ -55,10 +56,10 @@ def main() -> None:
     mb = read_pointmaps(run_dir / "predict/chunk-00001/pointmaps.mcap", {(sb, t) for t in times})
     S = read_pair_sim3(run_dir / "register/pair-00000/pair.parquet")
     H, W = ma[(sa, sa)][1].shape
-    tr_a = np.stack([ma[(sa, t)][0].reshape(-1, 3) for t in times], 1).astype(np.float64)
-    tr_b_own = np.stack([mb[(sb, t)][0].reshape(-1, 3) for t in times], 1).astype(np.float64)
-    ca = np.stack([ma[(sa, t)][1].reshape(-1) for t in times], 1).astype(np.float64)
-    cb = np.stack([mb[(sb, t)][1].reshape(-1) for t in times], 1).astype(np.float64)
+    tr_a = [ma[(sa, t)][0].reshape(-1, 3).astype(np.float64) for t in times]
+    tr_b_own = [mb[(sb, t)][0].reshape(-1, 3).astype(np.float64) for t in times]
+    ca = [ma[(sa, t)][1].reshape(-1).astype(np.float64) for t in times]
+    cb = [mb[(sb, t)][1].reshape(-1).astype(np.float64) for t in times]
     da, db = _own_depth(ma[(sa, sa)][0]), _own_depth(mb[(sb, sb)][0])
     cams = [read_cameras(run_dir / f"predict/chunk-{c:05d}/cameras.parquet")[2] for c in (0, 1)]
     cam_a, cam_b = cams[0][12:16, :3, 3], cams[1][0:4, :3, 3]
@@ -70,15 +71,16 @@ def main() -> None:
         ia, ib, ra, m = sp.seeds_a, sp.seeds_b, sp.region_a, sp.association
         pa, pb = sp.pixel_a, sp.pixel_b
         unit = float(np.median(da[da > 0]))
-        r = refine_alignment(S, tr_a[pa], tr_b_own[pb], np.sqrt(ca[pa] * cb[pb]), ra[m.ia], cam_a, cam_b,
+        r = refine_alignment(S, rows_over_time(tr_a, pa), rows_over_time(tr_b_own, pb),
+                             np.sqrt(rows_over_time(ca, pa) * rows_over_time(cb, pb)), ra[m.ia], cam_a, cam_b,
                              mode=p.refine, lambda_cam=p.lambda_cam, min_matches=p.refine_min_matches,
                              min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel,
                              margin=p.refine_margin, unit=unit)
         t3 = time.perf_counter()
         # b's seeds in a's frame, for the boundary
-        tr_b = S.apply(tr_b_own[ib].reshape(-1, 3)).reshape(-1, tr_b_own.shape[1], 3)
+        tr_b = S.apply(rows_over_time(tr_b_own, ib).reshape(-1, 3)).reshape(len(ib), -1, 3)
         asm = TrackAssembler([(0, 15), (12, 27)], 4, 1.0)
-        pos_a = np.repeat(tr_a[ia][:, :1], 16, axis=1)
+        pos_a = np.repeat(tr_a[0][ia][:, None], 16, axis=1)
         asm.add(0, local_track_id(0, ia), pos_a, np.ones(pos_a.shape[:2]), (np.zeros(0, int),) * 2)
         pos_b = np.repeat(tr_b[:, :1], 16, axis=1)
         asm.add(1, local_track_id(1, ib), pos_b, np.ones(pos_b.shape[:2]), (m.ia, m.ib))

@@ -11,6 +11,7 @@ reason go to ``refinement.parquet`` next to register's fallback record, and fuse
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Literal
@@ -27,6 +28,7 @@ from stages.geometry.shared_frame_match import associate_through_shared_frame, p
 from stages.geometry.sim3 import Sim3
 from stages.geometry.tracklet_priors import associate_seeds, seed_side
 from stages.geometry.tracklets import Association, AssociationParams, seed_stride
+from stages.geometry.vectors import rows_over_time
 from stages.register import read_pair_sim3
 
 TRACK_ID_CHUNK_SHIFT = 32
@@ -151,12 +153,13 @@ class PairAssociation:
         return self.seeds_b[self.association.ib]
 
 
-def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, conf_b: np.ndarray,
-                   depth_a: np.ndarray, depth_b_own: np.ndarray, shared_in_a: np.ndarray, S_a_b: Sim3,
-                   hw: tuple[int, int], p: AssociateParams) -> PairAssociation:
-    """Seeding and association of one pair, no I/O: the reference-row tracks over the overlap, (P, T, 3) in each
-    chunk's own frame, their confidences (P, T) (float32 or float64; computed in float64) and own depths (P,),
-    chunk a's map of the overlap's first frame (P, 3), register's S_a_b and the image size."""
+def associate_pair(tr_a: Sequence[np.ndarray], tr_b_own: Sequence[np.ndarray], conf_a: Sequence[np.ndarray],
+                   conf_b: Sequence[np.ndarray], depth_a: np.ndarray, depth_b_own: np.ndarray, shared_in_a: np.ndarray,
+                   S_a_b: Sim3, hw: tuple[int, int], p: AssociateParams) -> PairAssociation:
+    """Seeding and association of one pair, no I/O: the reference-row tracks over the overlap, one (P, 3) map per
+    overlap time in each chunk's own frame, their confidences (one (P,) map per time; float32 or float64,
+    computed in float64) and own depths (P,), chunk a's map of the overlap's first frame (P, 3), register's
+    S_a_b and the image size."""
     shared = p.method == "shared-frame"
     p_b = p.model_copy(update={"max_seeds": p.max_seeds_b}) if shared else p
     # b's seeding on a helper thread while a's seeds are placed in the shared frame (numpy and the KD-tree
@@ -165,15 +168,16 @@ def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, c
         side_b = helper.submit(seed_side, tr_b_own, conf_b, depth_b_own, hw, p_b, p.min_region_share)
         ia, ra, moving_a = seed_side(tr_a, conf_a, depth_a, hw, p, p.min_region_share)
         if shared:
-            q, seen = place_in_shared_frame(tr_a[ia, 0], shared_in_a, p.ray_noise_ratio, p.shared_gate_rel,
+            q, seen = place_in_shared_frame(tr_a[0][ia], shared_in_a, p.ray_noise_ratio, p.shared_gate_rel,
                                             p.occlusion_rel)
         ib, rb, moving_b = side_b.result()
     # seeds only, in float64 (Sim3.apply keeps float32 as float32)
-    tr_b = S_a_b.apply(tr_b_own[ib].astype(np.float64).reshape(-1, 3)).reshape(len(ib), *tr_b_own.shape[1:])
+    tr_b = S_a_b.apply(rows_over_time(tr_b_own, ib).astype(np.float64).reshape(-1, 3)).reshape(len(ib), -1, 3)
     track_a, track_b = np.ones(len(ia), bool), np.ones(len(ib), bool)
     if shared:
         stride_b = seed_stride(len(moving_b), p.max_seeds_b)
-        m = associate_through_shared_frame(tr_a[ia], shared_in_a, tr_b, ib, hw[1], stride_b, p, p.ray_noise_ratio,
+        m = associate_through_shared_frame(rows_over_time(tr_a, ia), shared_in_a, tr_b, ib, hw[1], stride_b, p,
+                                           p.ray_noise_ratio,
                                            q=q)
         if p.confirm_by_b and len(ia):
             track_a = ~seen | _moving_near(moving_b, q, hw, seed_stride(len(moving_a), p.max_seeds))
@@ -184,9 +188,9 @@ def associate_pair(tr_a: np.ndarray, tr_b_own: np.ndarray, conf_a: np.ndarray, c
             track_b = (y % s == s // 2) & (x % s == s // 2)
             track_b[m.ib] = True
     else:
-        m = associate_seeds(tr_a[ia].astype(np.float64), tr_b, depth_a[ia], depth_b_own[ib] * S_a_b.scale, ra, rb,
-                            shared_in_a if p.shared_frame_prior else None,
-                            S_a_b.apply(tr_b_own[:, 0].astype(np.float64)), p, p.ray_noise_ratio)
+        m = associate_seeds(rows_over_time(tr_a, ia).astype(np.float64), tr_b, depth_a[ia],
+                            depth_b_own[ib] * S_a_b.scale, ra, rb, shared_in_a if p.shared_frame_prior else None,
+                            S_a_b.apply(tr_b_own[0].astype(np.float64)), p, p.ray_noise_ratio)
     return PairAssociation(ia, ra, ib, rb, moving_b, seed_stride(max(len(moving_a), len(moving_b)), p.max_seeds), m,
                            track_a, track_b)
 
@@ -236,11 +240,11 @@ class AssociateStage(Stage):
                                 {(sa, t) for t in [sa, *times]} | {(sb, sb)})
         maps_b = read_pointmaps(ctx.input("predict", f"chunk-{b:05d}", "pointmaps.mcap"), {(sb, t) for t in times})
         H, W = maps_a[(sa, sa)][1].shape
-        # float32 as decoded (half the bytes of float64): associate_pair computes in float64
-        tr_a = np.stack([maps_a[(sa, t)][0].reshape(-1, 3) for t in times], axis=1)
-        tr_b_own = np.stack([maps_b[(sb, t)][0].reshape(-1, 3) for t in times], axis=1)
-        conf_a = np.stack([maps_a[(sa, t)][1].reshape(-1) for t in times], axis=1)
-        conf_b = np.stack([maps_b[(sb, t)][1].reshape(-1) for t in times], axis=1)
+        # per time and float32 as decoded (no (P, T, 3) stacks): associate_pair computes in float64
+        tr_a = [maps_a[(sa, t)][0].reshape(-1, 3) for t in times]
+        tr_b_own = [maps_b[(sb, t)][0].reshape(-1, 3) for t in times]
+        conf_a = [maps_a[(sa, t)][1].reshape(-1) for t in times]
+        conf_b = [maps_b[(sb, t)][1].reshape(-1) for t in times]
         depth_a, depth_b_own = _own_depth(maps_a[(sa, sa)][0]), _own_depth(maps_b[(sb, sb)][0])
         sp = associate_pair(tr_a, tr_b_own, conf_a, conf_b, depth_a, depth_b_own,
                             maps_a[(sb, sb)][0].reshape(-1, 3), S_static, (H, W), p)
@@ -252,14 +256,15 @@ class AssociateStage(Stage):
             frames, _, T, _ = read_cameras(ctx.input("predict", f"chunk-{c:05d}", "cameras.parquet"))
             row = {int(f): j for j, f in enumerate(frames)}
             cams[c] = T[[row[t] for t in times], :3, 3]
-        w = np.sqrt(conf_a[pa].astype(np.float64) * conf_b[pb])
+        w = np.sqrt(rows_over_time(conf_a, pa).astype(np.float64) * rows_over_time(conf_b, pb))
         unit = float(np.median(depth_a[depth_a > 0])) if (depth_a > 0).any() else 1.0
-        r = refine_alignment(S_static, tr_a[pa].astype(np.float64), tr_b_own[pb].astype(np.float64), w, ra[m.ia],
+        r = refine_alignment(S_static, rows_over_time(tr_a, pa).astype(np.float64),
+                             rows_over_time(tr_b_own, pb).astype(np.float64), w, ra[m.ia],
                              cams[a], cams[b], mode=p.refine, lambda_cam=p.lambda_cam, min_matches=p.refine_min_matches,
                              min_regions=p.refine_min_regions, kernel_rel=p.refine_kernel_rel, margin=p.refine_margin,
                              unit=unit)
         if r.used:
-            r = self._static_guard(r, S_static, maps_a[(sb, sb)][0].reshape(-1, 3), tr_b_own[:, 0], sp.moving_b,
+            r = self._static_guard(r, S_static, maps_a[(sb, sb)][0].reshape(-1, 3), tr_b_own[0], sp.moving_b,
                                    unit, p.refine_static_tolerance)
         self._write_refinement(ctx, reg_level, reg_reason, p.refine, r)
         return {"enabled": True, "seeds_a": int(len(ia_seeds)), "seeds_b": int(len(ib_seeds)),

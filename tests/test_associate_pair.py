@@ -42,7 +42,9 @@ def test_a_fragment_needs_motion_in_b_where_a_sees_it_at_the_shared_frame():
     S = Sim3(1.0, np.eye(3), np.zeros(3))
 
     def fragments(p: AssociateParams) -> dict:
-        sp = associate_pair(tr_a, tr_b, conf, conf, depth, depth, X, S, (H, W), p)
+        per_time = lambda x: [x[:, j] for j in range(T)]  # noqa: E731
+        sp = associate_pair(per_time(tr_a), per_time(tr_b), per_time(conf), per_time(conf), depth, depth, X, S,
+                            (H, W), p)
         kept = set(sp.seeds_a[sp.track_a].tolist())
         return {name: np.mean([px in kept for px in blob]) for name, blob in
                 (("agree", agree), ("disagree", disagree), ("hidden", hidden))}, sp

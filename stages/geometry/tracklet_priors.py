@@ -8,6 +8,8 @@ physical point lie close; the third filters scattered tracking noise from real m
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
@@ -60,31 +62,31 @@ def blob_area(mask: np.ndarray) -> np.ndarray:
     return area[lab.reshape(-1)]
 
 
-def seed_side(tracks: np.ndarray, conf: np.ndarray, depth: np.ndarray, hw: tuple[int, int], p, min_region_share: float
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def seed_side(tracks: Sequence[np.ndarray], conf: Sequence[np.ndarray], depth: np.ndarray, hw: tuple[int, int], p,
+              min_region_share: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Seeds of one chunk's reference frame over the overlap: (seed pixels (n,), their regions (n,), every moving
-    pixel (k,)). ``tracks`` (P, T, 3) and ``conf`` (P, T) over the overlap (float32 or float64; computed in
-    float64), ``depth`` (P,) own depths, all in the chunk's frame; ``p`` the AssociationParams; blobs under
-    ``min_region_share`` of the image seed nothing."""
+    pixel (k,)). ``tracks``: one (P, 3) map per overlap time, ``conf`` one (P,) confidence map per time (float32
+    or float64; computed in float64), ``depth`` (P,) own depths, all in the chunk's frame; ``p`` the
+    AssociationParams; blobs under ``min_region_share`` of the image seed nothing."""
     from stages.geometry.tracklets import seed_tracklets
 
     H, W = hw
     # squared displacements in float64 by einsum (3x faster than norm), one time at a time: (P, 3) temporaries
     # instead of a (P, T, 3) stack, the same bits. A non-finite entry anywhere in a track makes its largest
     # displacement non-finite, one in the confidences their mean, so those give validity.
-    base = tracks[:, 0].astype(np.float64)
-    if tracks.shape[1] > 1:
+    base = np.asarray(tracks[0], np.float64)
+    if len(tracks) > 1:
         d = np.empty(base.shape)
         disp2 = None
-        for j in range(1, tracks.shape[1]):  # running maxima: max(axis=1) over a few columns is 15x slower
-            e = np.einsum("pk,pk->p", np.subtract(tracks[:, j], base, out=d), d)
+        for x in tracks[1:]:  # running maxima: max(axis=1) over a few columns is 15x slower
+            e = np.einsum("pk,pk->p", np.subtract(x, base, out=d), d)
             disp2 = e if disp2 is None else np.maximum(disp2, e, out=disp2)
     else:
         disp2 = np.where(finite_rows(base), 0.0, np.nan)
-    conf_mean = conf[:, 0].astype(np.float64)  # column adds: conf.mean(axis=1)'s bits, 5x faster
-    for j in range(1, conf.shape[1]):
-        conf_mean += conf[:, j]
-    conf_mean /= conf.shape[1]
+    conf_mean = np.array(conf[0], np.float64)  # time by time: a (P, T) stack's mean(axis=1) bits, 5x faster
+    for c in conf[1:]:
+        conf_mean += c
+    conf_mean /= len(conf)
     valid = np.isfinite(disp2) & np.isfinite(conf_mean) & (depth > 0)
     disp_rel = np.where(valid, np.sqrt(disp2) / np.where(depth > 0, depth, 1.0), 0.0)
     idx, region = seed_tracklets(conf_mean.reshape(H, W), disp_rel.reshape(H, W), valid.reshape(H, W), p)

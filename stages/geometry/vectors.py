@@ -7,6 +7,8 @@ about 3x slower than the column adds below.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 
@@ -38,6 +40,12 @@ def all3(flags: np.ndarray) -> np.ndarray:
 def finite_rows(x: np.ndarray) -> np.ndarray:
     """(N,) bool: the rows of (N, 3) ``x`` whose three values are finite."""
     return all3(np.isfinite(x))
+
+
+def rows_over_time(per_time: Sequence[np.ndarray], idx: np.ndarray) -> np.ndarray:
+    """(n, T, ...) the rows ``idx`` of each of T per-time arrays (P, ...), stacked on axis 1: a track's samples
+    without first stacking all P rows (a (P, T, 3) float32 stack of 518x518 maps took 10 ms)."""
+    return np.stack([x[idx] for x in per_time], axis=1)
 
 
 def median(x: np.ndarray, overwrite: bool = False) -> float:
