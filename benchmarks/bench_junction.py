@@ -78,7 +78,7 @@ def main() -> None:
                              margin=p.refine_margin, unit=unit)
         t3 = time.perf_counter()
         # b's seeds in a's frame, for the boundary
-        tr_b = S.apply(rows_over_time(tr_b_own, ib).reshape(-1, 3)).reshape(len(ib), -1, 3)
+        tr_b = S.apply(rows_over_time(tr_b_own, ib).reshape(-1, 3)).reshape(len(ib), len(tr_b_own), 3)
         asm = TrackAssembler([(0, 15), (12, 27)], 4, 1.0)
         pos_a = np.repeat(tr_a[0][ia][:, None], 16, axis=1)
         asm.add(0, local_track_id(0, ia), pos_a, np.ones(pos_a.shape[:2]), (np.zeros(0, int),) * 2)

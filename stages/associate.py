@@ -172,7 +172,8 @@ def associate_pair(tr_a: Sequence[np.ndarray], tr_b_own: Sequence[np.ndarray], c
                                             p.occlusion_rel)
         ib, rb, moving_b = side_b.result()
     # seeds only, in float64 (Sim3.apply keeps float32 as float32)
-    tr_b = S_a_b.apply(rows_over_time(tr_b_own, ib).astype(np.float64).reshape(-1, 3)).reshape(len(ib), -1, 3)
+    tr_b = S_a_b.apply(rows_over_time(tr_b_own, ib).astype(np.float64).reshape(-1, 3)).reshape(
+        len(ib), len(tr_b_own), 3)
     track_a, track_b = np.ones(len(ia), bool), np.ones(len(ib), bool)
     if shared:
         stride_b = seed_stride(len(moving_b), p.max_seeds_b)

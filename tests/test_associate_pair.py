@@ -55,3 +55,20 @@ def test_a_fragment_needs_motion_in_b_where_a_sees_it_at_the_shared_frame():
     assert len(sp.association.ia) > 0 and sp.track_a[sp.association.ia].all()  # matched seeds stay fragments
     off, _ = fragments(AssociateParams(confirm_by_b=False))
     assert off == {"agree": 1.0, "disagree": 1.0, "hidden": 1.0}, off
+
+
+def test_a_static_overlap_seeds_and_matches_nothing():
+    X = _plane()
+    still = [X.copy() for _ in range(T)]  # nothing moves: no seeds on either side (none in a's chunk only)
+    moving_a = [X + j * np.array([0.04, 0.0, 0.0]) * np.isin(np.arange(H * W), _blob(4, 4))[:, None]
+                for j in range(T)]
+    conf = [np.full(H * W, 3.0) for _ in range(T)]
+    depth = X[:, 2].copy()
+    S = Sim3(1.0, np.eye(3), np.zeros(3))
+    for method in ("shared-frame", "tracklets"):
+        p = AssociateParams(method=method)
+        for tr_a in (still, moving_a):
+            sp = associate_pair(tr_a, still, conf, conf, depth, depth, X, S, (H, W), p)
+            assert len(sp.seeds_b) == 0 and len(sp.association.ia) == 0 and len(sp.pixel_a) == 0
+            assert (len(sp.seeds_a) > 0) == (tr_a is moving_a)
+
