@@ -2,8 +2,8 @@
 
 With glibc's defaults a freed multi-MB block is often handed back to the kernel (unmapped, or trimmed off the
 heap top) and the next map of the same size faults in fresh zeroed pages: a third of the kernel time of the
-cross-chunk stages at 518x518. These settings keep such blocks in the heap for reuse. The cost is that up to
-``TRIM_THRESHOLD`` of freed memory may stay resident in a process.
+cross-chunk stages at 518x518. These settings keep such blocks in the heap for reuse. The cost is that freed
+memory up to ``TRIM_THRESHOLD`` may stay resident per malloc arena (the main heap and one per busy thread).
 """
 
 from __future__ import annotations
@@ -12,8 +12,10 @@ import ctypes
 import ctypes.util
 import os
 
-MMAP_THRESHOLD = 64 << 20
-"""Blocks below this come from the heap, not from their own mapping (a 640x480 float32 map is 3.7 MB)."""
+MMAP_THRESHOLD = 32 << 20
+"""Blocks below this come from the heap, not from their own mapping (a 640x480 float32 map is 3.7 MB). glibc
+before 2.35 refuses more than 32 MB on 64-bit systems, and a refused threshold with the other two settings
+applied would map every large block anew."""
 TRIM_THRESHOLD = 256 << 20
 """Free memory at the heap top is returned to the kernel only beyond this."""
 TOP_PAD = 64 << 20
@@ -28,15 +30,21 @@ def environ() -> dict[str, str]:
             "MALLOC_TOP_PAD_": str(TOP_PAD)}
 
 
+def user_settings() -> bool:
+    """Whether the user chose malloc settings themselves: any of :func:`environ`'s variables, or glibc malloc
+    tunables (theirs win)."""
+    return any(k in os.environ for k in environ()) or "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", "")
+
+
 def tune() -> bool:
-    """Apply the settings to this process; False where the C library is not glibc (nothing changes) or the
-    user set any MALLOC_*_ variable (theirs win)."""
-    if any(k in os.environ for k in environ()):
+    """Apply the settings to this process; False where the user chose their own (:func:`user_settings`), the C
+    library is not glibc or it refuses a value (nothing is changed then, or only the settings before it)."""
+    if user_settings():
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
         mallopt = libc.mallopt
-    except (OSError, AttributeError):
+    except (OSError, AttributeError, TypeError):  # no libc to load (Windows), no mallopt (macOS)
         return False
     # the mmap threshold first: setting the trim threshold turns the adaptive mmap threshold off, and without a
     # fixed one each large block would get its own mapping (what Dask's nanny default did to predict, 1.7x slower)

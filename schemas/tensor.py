@@ -266,7 +266,7 @@ def _f16_table() -> np.ndarray:
 
 def _f16_to_f32(bits: np.ndarray) -> np.ndarray:
     """float16 values given as their uint16 bit patterns -> float32, bit for bit ``astype(np.float32)``."""
-    return np.take(_f16_table(), bits, mode="clip")
+    return np.asarray(np.take(_f16_table(), bits, mode="clip"))  # a 0-d input stays an array
 
 
 @lru_cache(maxsize=8)

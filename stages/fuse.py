@@ -9,9 +9,13 @@ Outputs: per-frame camera poses T_world_cam (poses.parquet), chunk-to-world simi
 (chunk_to_world.parquet), global 3D trajectories (tracks.parquet, sorted by track id), and world.mcap with the
 Foxglove channels (decimated coloured cloud per frame, camera transforms, confidence image, calibration, source
 image, trajectories and the camera path as line strips, a decimated static map); dense world points come from
-predict's maps and chunk_to_world (``stages.io.world.world_points``). Dense data streams one chunk at a time (the
-next one is read ahead on a helper thread, so two are in memory at most), the track samples spill to disk and
-are sorted one id bucket at a time (``stages.io.tracks``): memory flat in video length.
+predict's maps and chunk_to_world (``stages.io.world.world_points``). Dense data streams one chunk at a time: the
+next one is read ahead on a helper thread, and each map row is reduced on the decode threads as it is decoded
+(the reference row to the seeds' tracks and the static map's candidates, an owned P_i(i) to its preview), so two
+chunks' reductions, the next chunk's compressed maps and each decode thread's reused row buffers are in memory at
+most.
+The track samples spill to disk and are sorted one id bucket at a time (``stages.io.tracks``): memory flat in
+video length.
 """
 
 from __future__ import annotations
@@ -126,7 +130,7 @@ class FuseStage(Stage):
 
         with McapArtifactWriter(ctx.out / "world.mcap", provenance=ctx.provenance(self.name)) as w, \
                 ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(DECODE_THREADS) as pool:
-            # chunk k + 1 is read while chunk k is fused: two chunks' reductions in memory at most
+            # chunk k + 1 is read while chunk k is fused (see the module docstring for what is in memory)
             ahead = reader.submit(load, 0, not static_map.full, pool)
             for k in range(K_chunks):
                 mine, cam_frames, T_chunk_cam, K, reduced, src = ahead.result()

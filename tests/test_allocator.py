@@ -34,7 +34,7 @@ print(json.dumps({"tuned": tuned, "faults": resource.getrusage(resource.RUSAGE_S
 
 
 def probe(mode: str, **env: str) -> dict:
-    clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
     out = subprocess.run([sys.executable, "-c", PROBE, mode], env={**clean, **env}, check=True,
                          capture_output=True, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
     return json.loads(out.stdout)
@@ -49,12 +49,13 @@ def test_tuned_process_reuses_large_blocks_instead_of_faulting_them_in_again():
     assert tuned["faults"] < 3 * pages       # the first round, then reused
 
 
-def test_the_users_malloc_variables_win():
+def test_the_users_malloc_settings_win():
     assert probe("tune", MALLOC_TRIM_THRESHOLD_="131072")["tuned"] is False
+    assert probe("tune", GLIBC_TUNABLES="glibc.malloc.arena_max=2")["tuned"] is False
 
 
-def _worker_malloc_env() -> dict[str, str]:
-    return {k: v for k, v in os.environ.items() if k.startswith("MALLOC_")}
+def _worker_malloc_env() -> dict[str, str | None]:
+    return {k: os.environ.get(k) for k in allocator.environ()}
 
 
 def test_dask_workers_get_the_same_settings_or_the_users(monkeypatch):
@@ -62,16 +63,25 @@ def test_dask_workers_get_the_same_settings_or_the_users(monkeypatch):
 
     from workflows.dask_exec import local_cluster
 
+    saved = dict(os.environ)  # an in-process nanny sets its workers' variables in this process too
     for k in allocator.environ():
         monkeypatch.delenv(k, raising=False)
-    cluster = local_cluster(1, 0)  # a real worker process, started by its nanny
+    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
     try:
-        with Client(cluster) as client:
-            (seen,) = client.run(_worker_malloc_env).values()
+        cluster = local_cluster(1, 0)  # a real worker process, started by its nanny
+        try:
+            with Client(cluster) as client:
+                (seen,) = client.run(_worker_malloc_env).values()
+        finally:
+            cluster.close()
     finally:
-        cluster.close()
+        os.environ.clear()
+        os.environ.update(saved)
     assert seen == allocator.environ()  # and not the nanny's own MALLOC_TRIM_THRESHOLD_=65536
     monkeypatch.setenv("MALLOC_TRIM_THRESHOLD_", "131072")  # inherited by the workers; the nanny adds nothing
+    assert set(nanny_environ().values()) == {None}
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.trim_threshold=131072")
     assert set(nanny_environ().values()) == {None}
 
 

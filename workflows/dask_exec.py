@@ -45,10 +45,9 @@ def nanny_environ() -> dict[str, str | None]:
     Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in every worker, which turns off glibc's adaptive mmap
     threshold: each large temporary array is then mapped and unmapped again, and predict ran 1.7x slower in a
     worker than in-process. Workers get the settings ``longdpm`` itself runs with (``pipeline.allocator``), or,
-    where the user set any MALLOC_*_ variable, the user's, which they inherit."""
-    ours = allocator.environ()
-    users = any(k in os.environ for k in ours)
-    return {k: None if users else v for k, v in ours.items()}
+    where the user chose their own (``allocator.user_settings``), only the user's, which they inherit."""
+    users = allocator.user_settings()
+    return {k: None if users else v for k, v in allocator.environ().items()}
 
 
 def local_cluster(workers: int, gpu_workers: int, dashboard: bool = False):

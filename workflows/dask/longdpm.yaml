@@ -6,6 +6,6 @@
 distributed:
   nanny:
     pre-spawn-environ:
-      MALLOC_MMAP_THRESHOLD_: "67108864"
+      MALLOC_MMAP_THRESHOLD_: "33554432"
       MALLOC_TRIM_THRESHOLD_: "268435456"
       MALLOC_TOP_PAD_: "67108864"
