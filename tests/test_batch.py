@@ -80,6 +80,7 @@ def test_corrupt_log_fails_alone_and_gpu_units_run_on_the_gpu_worker(first_batch
         assert (Path(v["run_dir"]) / "fuse" / "video" / "world.mcap").exists()
     units = s["units"]
     assert len(units) == 18 and all(u["ok"] for u in units)
+    assert all(u["cpu_seconds"] > 0 for u in units)  # measured in the worker process that ran the unit
     placed = {(u["unit"].split("/")[0], u["worker"]) for u in units}
     assert {w for st, w in placed if st == "predict"} == {"gpu-0"}
     assert {w for st, w in placed if st != "predict"} == {"cpu-0"}   # CPU units stay off the GPU worker

@@ -51,6 +51,8 @@ def test_first_run_executes_every_unit(kubric_run):
     assert s["register"]["executed"] == 2 and s["associate"]["executed"] == 2 and s["fuse"]["executed"] == 1
     assert all(v["cached"] == 0 for v in s.values())
     assert json.loads(summary.read_text())["peak_rss_mb"] > 0
+    # process CPU per stage: positive wherever units ran
+    assert all(v["cpu_seconds"] > 0 for v in s.values()), s
     for v in s.values():
         for out in v["outputs"]:
             assert (run_dir / out).exists() or __import__("pathlib").Path(out).exists()
@@ -63,7 +65,7 @@ def test_identical_rerun_executes_nothing(kubric_run, monkeypatch, tmp_path):
     assert run_cli("run", log, "--out", run_dir, "--summary-json", summary) == 0
     s = summary_of(summary)
     assert counter.calls == 0
-    assert all(v["executed"] == 0 for v in s.values()), s
+    assert all(v["executed"] == 0 and v["cpu_seconds"] == 0 for v in s.values()), s
 
 
 def test_fuse_param_reexecutes_only_fuse(kubric_run, monkeypatch, tmp_path, capsys):

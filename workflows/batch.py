@@ -259,4 +259,5 @@ def batch_summary(jobs: list[VideoJob], metrics: dict[str, Any], wall_s: float) 
 
 def unit_record(video: str, r: UnitResult) -> dict[str, Any]:
     return {"video": video, "unit": r.ref, "ok": r.ok, "skipped": r.skipped, "worker": r.worker,
-            "seconds": round(r.seconds, 4), "started_unix": r.started_unix, "finished_unix": r.finished_unix}
+            "seconds": round(r.seconds, 4), "cpu_seconds": round(r.cpu_seconds, 4), "started_unix": r.started_unix,
+            "finished_unix": r.finished_unix}

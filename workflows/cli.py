@@ -53,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth-topic")
     p.add_argument("--calibration-topic")
     p.add_argument("--device", default="cpu", help="torch device for predictors (not hashed)")
-    p.add_argument("--summary-json", metavar="FILE", help="write per-stage executed/cached/seconds/outputs")
+    p.add_argument("--summary-json", metavar="FILE", help="write per-stage executed/cached/seconds/cpu_seconds/outputs")
     p.add_argument("--progress", choices=["auto", "on", "off"], default="auto")
     _add_until_arg(p)
     _add_keep_arg(p, "all")

@@ -79,6 +79,7 @@ class VideoJob:
         return {"executed": executed, "cached": len(units) - len(refs),
                 "failed": sum(1 for r in done if not r.ok and not r.skipped),
                 "seconds": round(sum(r.seconds for r in done), 3),
+                "cpu_seconds": round(sum(r.cpu_seconds for r in done), 3),
                 "outputs": [str(self.rs.store.unit_dir(name, u.key) / a.filename) for u in units
                             for a in stage.outputs.values()],
                 "causes": causes}
@@ -238,9 +239,10 @@ class InProcessExecutor:
             if per_unit:
                 self.progress.start(name, len(group))
             for t in group:
-                started, t0 = time.time(), time.perf_counter()
+                started, t0, c0 = time.time(), time.perf_counter(), time.process_time()
                 execute(t, Progress.disabled() if per_unit else self.progress)
                 self._done.append((t.task_key, UnitResult(t.stage, t.key, ok=True, seconds=time.perf_counter() - t0,
+                                                          cpu_seconds=time.process_time() - c0,
                                                           started_unix=started, finished_unix=time.time(),
                                                           worker="local")))
                 if per_unit:

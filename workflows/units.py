@@ -55,6 +55,7 @@ class UnitResult:
     error: str | None = None          # one line
     skipped: bool = False             # not run because an upstream unit failed
     seconds: float = 0.0
+    cpu_seconds: float = 0.0          # CPU time of the process that ran it (all its threads) while it ran
     started_unix: float = 0.0
     finished_unix: float = 0.0
     worker: str = ""
@@ -112,7 +113,7 @@ def run_unit(task: UnitTask, *upstream: UnitResult) -> UnitResult:
         return UnitResult(task.stage, task.key, ok=False, skipped=True, worker=worker_name(),
                           error=failed.error)
     started = time.time()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     error = None
     try:
         execute(task)
@@ -125,5 +126,6 @@ def run_unit(task: UnitTask, *upstream: UnitResult) -> UnitResult:
         path.write_text(f"unit: {task.ref}\n\n{traceback.format_exc()}")
         error = f"internal error in {task.ref}: {e!r}; traceback in {path}"
     return UnitResult(task.stage, task.key, ok=error is None, error=error, seconds=time.perf_counter() - t0,
+                      cpu_seconds=time.process_time() - c0,
                       started_unix=started, finished_unix=time.time(), worker=worker_name(),
                       peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
