@@ -72,7 +72,7 @@ def main() -> int:
            "register_s_per_pair": s["register"]["seconds"] / max(1, s["register"]["executed"]),
            "cross_chunk_frames_per_s": frames / (s["register"]["seconds"] + s["associate"]["seconds"]
                                                   + s["fuse"]["seconds"]),
-           # CPU time moves less with the machine's other load than wall time does
+           # what the stages cost in CPU time (all threads), beside their wall time
            "cross_chunk_cpu_ms_per_frame": 1000 * sum(s[st].get("cpu_seconds", 0.0)
                                                       for st in ("register", "associate", "fuse")) / frames,
            "wall_s": wall, "ate": m["ate"], "rpe_trans": m["rpe_trans"],
