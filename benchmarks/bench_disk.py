@@ -58,8 +58,12 @@ def main() -> int:
     subprocess.run([*longdpm, "run", str(log), "--out", str(run_dir), "--summary-json", str(summary),
                     "--progress", "off", *extra, *[x for o in args.overrides for x in ("--set", o)]],
                    check=True, stdout=subprocess.DEVNULL)
-    wall = time.perf_counter() - t0
+    run_wall = time.perf_counter() - t0
     s = json.loads(summary.read_text())["stages"]
+
+    def wall(stage: str) -> float:
+        return s[stage].get("wall_seconds", s[stage]["seconds"])
+
     ev = subprocess.run([*longdpm, "eval", str(run_dir), "--json", *([] if args.synth else ["--se3"])],
                         check=True, capture_output=True, text=True)
     m = json.loads(ev.stdout)
@@ -69,13 +73,14 @@ def main() -> int:
     row = {"tag": args.tag, "log": log.name, "frames": frames, "log_MB": log.stat().st_size / 1e6,
            "MB_per_frame": total / 1e6 / frames, **{f"{st}_MB": b / 1e6 for st, b in sizes.items()},
            **{f"{st}_s": s[st]["seconds"] for st in STAGES},
-           "register_s_per_pair": s["register"]["seconds"] / max(1, s["register"]["executed"]),
-           "cross_chunk_frames_per_s": frames / (s["register"]["seconds"] + s["associate"]["seconds"]
-                                                  + s["fuse"]["seconds"]),
+           # wall time of each stage, first unit's start to last unit's end (register and associate run two
+           # units at once in `longdpm run`; an older summary without it had one unit at a time)
+           "register_s_per_pair": wall("register") / max(1, s["register"]["executed"]),
+           "cross_chunk_frames_per_s": frames / (wall("register") + wall("associate") + wall("fuse")),
            # what the stages cost in CPU time (all threads), beside their wall time
            "cross_chunk_cpu_ms_per_frame": 1000 * sum(s[st].get("cpu_seconds", 0.0)
                                                       for st in ("register", "associate", "fuse")) / frames,
-           "wall_s": wall, "ate": m["ate"], "rpe_trans": m["rpe_trans"],
+           "wall_s": run_wall, "ate": m["ate"], "rpe_trans": m["rpe_trans"],
            **{k: m[k] for k in ("tracking_epe", "tracking_epe_cross", "assoc_precision") if k in m}}
     print(json.dumps(row))
     with open(args.out / "rows.jsonl", "a") as fh:

@@ -95,6 +95,9 @@ class Stage:
     unit_kind: ClassVar[UnitKind] = "video"
     outputs: ClassVar[dict[str, ArtifactSpec]] = {}
     resources: ClassVar[Resources] = Resources()
+    concurrent_units: ClassVar[bool] = False
+    """Its units are independent CPU work that leaves a core idle part of the time: the in-process executor runs
+    several at once (Dask workers run units side by side anyway)."""
 
     def resources_for(self, params: StageParams, runtime: Runtime) -> Resources:
         """What one unit needs with these params (a predictor on CUDA needs a GPU; the rest is CPU work)."""

@@ -212,6 +212,7 @@ class AssociateStage(Stage):
     Params = AssociateParams
     upstream = ("chunk", "predict", "register")
     unit_kind = "pair"
+    concurrent_units = True  # a pair keeps 1.2-1.5 of 2 cores busy (decode threads, then one-core maths)
     outputs = {"matches": ArtifactSpec("matches.parquet", "parquet", "matched tracklets a <-> b with cues"),
                "seeds": ArtifactSpec("seeds.parquet", "parquet", "candidate seed tracklets of both chunks"),
                "refinement": ArtifactSpec("refinement.parquet", "parquet",

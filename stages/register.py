@@ -49,6 +49,7 @@ class RegisterStage(Stage):
     Params = RegistrationParams
     upstream = ("chunk", "predict")
     unit_kind = "pair"
+    concurrent_units = True  # a pair keeps 1.2-1.5 of 2 cores busy (decode threads, then one-core maths)
     outputs = {"pair": ArtifactSpec("pair.parquet", "parquet", "S_a_b with counts, residuals, fallback level"),
                "overlay": ArtifactSpec("overlap.mcap", "mcap", "static anchors / dynamic supports (Foxglove)")}
 

@@ -99,6 +99,45 @@ def test_register_param_reexecutes_register_and_dependents(kubric_run, tmp_path,
     assert "register: fresh" in capsys.readouterr().out
 
 
+def test_pair_units_run_side_by_side_with_the_outputs_of_one_at_a_time(kubric_run, monkeypatch, tmp_path):
+    """register and associate units run two at a time in `longdpm run` (concurrent_units): their units overlap
+    in time, and every register, associate and fuse file is the same byte for byte as with one unit at a time."""
+    import threading
+    import time
+
+    from stages.register import RegisterStage
+    from workflows import driver
+
+    log, run_dir, _ = kubric_run
+    spans: list[tuple[float, float, str]] = []
+    original = RegisterStage.run
+
+    def timed(stage, ctx):
+        t0 = time.perf_counter()
+        try:
+            return original(stage, ctx)
+        finally:
+            spans.append((t0, time.perf_counter(), threading.current_thread().name))
+
+    monkeypatch.setattr(RegisterStage, "run", timed)
+    outs = {}
+    for threads in (2, 1):
+        monkeypatch.setattr(driver, "UNIT_THREADS", threads)
+        work = tmp_path / f"threads-{threads}"
+        shutil.copytree(run_dir, work, ignore=shutil.ignore_patterns("register", "associate", "fuse"))
+        spans.clear()
+        summary = tmp_path / f"s{threads}.json"
+        assert run_cli("run", log, "--out", work, "--summary-json", summary) == 0
+        s = summary_of(summary)
+        assert s["register"]["executed"] == 2 and s["associate"]["executed"] == 2
+        (a0, a1, ta), (b0, b1, tb) = sorted(spans)
+        assert (b0 < a1 and ta != tb) == (threads == 2), spans  # overlapping, on two threads
+        outs[threads] = {p.relative_to(work): p.read_bytes() for st in ("register", "associate", "fuse")
+                         for p in sorted((work / st).rglob("*")) if p.is_file() and p.name != "manifest.json"}
+    assert outs[2].keys() == outs[1].keys() and len(outs[1]) > 10
+    assert all(outs[2][k] == outs[1][k] for k in outs[1]), [k for k in outs[1] if outs[2][k] != outs[1][k]]
+
+
 def test_export_tum_one_pose_per_frame_and_eval(kubric_run, tmp_path, capsys):
     from stages.io.tum import read_tum
 

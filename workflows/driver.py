@@ -9,7 +9,9 @@ then everything downstream of it. Executors: :class:`InProcessExecutor` (this pr
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
@@ -73,6 +75,7 @@ class VideoJob:
         units = self.planned[name]
         refs = set(self.todo.get(name, []))
         done = [self.results[r] for r in refs if r in self.results]
+        ran = [r for r in done if r.started_unix]  # not the ones skipped for an upstream failure
         executed = sum(1 for r in done if r.ok)
         stage = BY_NAME[name]
         causes = sorted({f"{u.state} ({u.cause})" for u in units if str(u.ref) in refs})
@@ -80,6 +83,9 @@ class VideoJob:
                 "failed": sum(1 for r in done if not r.ok and not r.skipped),
                 "seconds": round(sum(r.seconds for r in done), 3),
                 "cpu_seconds": round(sum(r.cpu_seconds for r in done), 3),
+                # first start to last end: below ``seconds`` when units ran side by side
+                "wall_seconds": round(max((r.finished_unix for r in ran), default=0.0)
+                                      - min((r.started_unix for r in ran), default=0.0), 3),
                 "outputs": [str(self.rs.store.unit_dir(name, u.key) / a.filename) for u in units
                             for a in stage.outputs.values()],
                 "causes": causes}
@@ -220,11 +226,17 @@ def drive(jobs: list[VideoJob], executor: Executor, on_result: Callable[[VideoJo
                 job.lock.release()
 
 
-class InProcessExecutor:
-    """Runs each submitted task at once, in this process, in the order given (the plan's dependency order).
+UNIT_THREADS = os.cpu_count() or 1
+"""Most units of a ``concurrent_units`` stage the in-process executor runs at once."""
 
-    Errors propagate as they are (one line for a user error at the CLI), and a stage with one unit hands the
-    progress bar to that unit."""
+
+class InProcessExecutor:
+    """Runs each submitted task at once, in this process, stage by stage in the order given (the plan's dependency
+    order); the units of a ``concurrent_units`` stage run on up to ``UNIT_THREADS`` threads (a unit's outputs do
+    not depend on what runs beside it).
+
+    Errors propagate as they are (one line for a user error at the CLI) once the units already running have
+    finished; a stage with one unit hands the progress bar to that unit."""
 
     def __init__(self, progress: Progress):
         self.progress = progress
@@ -235,20 +247,40 @@ class InProcessExecutor:
         for t in tasks:
             by_stage.setdefault(t.stage, []).append(t)
         for name, group in by_stage.items():
-            per_unit = len(group) > 1
-            if per_unit:
-                self.progress.start(name, len(group))
-            for t in group:
-                started, t0, c0 = time.time(), time.perf_counter(), time.process_time()
-                execute(t, Progress.disabled() if per_unit else self.progress)
-                self._done.append((t.task_key, UnitResult(t.stage, t.key, ok=True, seconds=time.perf_counter() - t0,
-                                                          cpu_seconds=time.process_time() - c0,
-                                                          started_unix=started, finished_unix=time.time(),
-                                                          worker="local")))
-                if per_unit:
+            if len(group) == 1:
+                self._done.append(self._run(group[0], self.progress))
+                continue
+            self.progress.start(name, len(group))
+            width = min(len(group), UNIT_THREADS) if BY_NAME[name].concurrent_units else 1
+            if width == 1:
+                for t in group:
+                    self._done.append(self._run(t, Progress.disabled()))
                     self.progress.advance()
-            if per_unit:
-                self.progress.finish()
+            else:
+                c0, results = time.process_time(), []
+                with ThreadPoolExecutor(width, thread_name_prefix=f"{name}-unit") as pool:
+                    futures = [pool.submit(self._run, t, Progress.disabled()) for t in group]
+                    try:
+                        for f in as_completed(futures):
+                            results.append(f.result())
+                            self.progress.advance()
+                    except BaseException:  # a failed unit or Ctrl-C: start no other, let the running ones commit
+                        pool.shutdown(wait=True, cancel_futures=True)
+                        raise
+                # each unit's process CPU time counted its neighbours' too: share the stage's among them
+                cpu, wall = time.process_time() - c0, sum(r.seconds for _, r in results)
+                for _, r in results:
+                    r.cpu_seconds = cpu * r.seconds / wall if wall > 0 else cpu / len(results)
+                self._done.extend(results)
+            self.progress.finish()
+
+    @staticmethod
+    def _run(t: UnitTask, progress: Progress) -> tuple[str, UnitResult]:
+        started, t0, c0 = time.time(), time.perf_counter(), time.process_time()
+        execute(t, progress)
+        return t.task_key, UnitResult(t.stage, t.key, ok=True, seconds=time.perf_counter() - t0,
+                                      cpu_seconds=time.process_time() - c0, started_unix=started,
+                                      finished_unix=time.time(), worker="local")
 
     def wait(self, timeout: float) -> list[tuple[str, UnitResult]]:
         done, self._done = self._done, []
