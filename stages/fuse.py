@@ -113,7 +113,7 @@ class FuseStage(Stage):
                     ref = [row[t] for t in range(s_k, e_k + 1)]
                     out["pos"] = np.stack([S.apply(P.reshape(-1, 3)[nodes]) for P, _ in ref], axis=1)
                     out["conf"] = np.stack([C.reshape(-1)[nodes] for _, C in ref], axis=1)
-                    out["static"] = static_candidates(S, ref, VoxelMap.STATIC_REL) if static else None
+                    out["static"] = static_candidates(S, ref, STATIC_REL) if static else None
                 if i in mine:
                     pts_chunk, conf = row[i]
                     idx = preview_indices(*conf.shape, p.preview_points)
@@ -212,15 +212,15 @@ class FuseStage(Stage):
         w.protobuf(topics.WORLD_STATIC_MAP, fx.point_cloud(pts, rgb, WORLD_FRAME, lt0), lt0)
 
 
+STATIC_REL = 0.01
+"""A reference pixel joins the static map when its track moves less than this fraction of its depth over the
+chunk."""
 VOXEL_REL = 0.01
 """The static map's voxel side: this fraction of the first chunk's median static depth in the world frame."""
 
 
 class VoxelMap:
     """Accumulated static points of every chunk's reference frame, one point per voxel, at most ``limit``."""
-
-    STATIC_REL = 0.01
-    """A reference pixel is static when its track moves less than this fraction of its depth over the chunk."""
 
     def __init__(self, limit: int):
         self.limit, self.voxel = limit, None
