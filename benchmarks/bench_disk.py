@@ -64,6 +64,12 @@ def main() -> int:
     def wall(stage: str) -> float:
         return s[stage].get("wall_seconds", s[stage]["seconds"])
 
+    cross = ("register", "associate", "fuse")
+    if all("started_unix" in s[st] for st in cross):  # first register start to fuse's end (stages overlap)
+        cross_wall = s["fuse"]["finished_unix"] - min(s[st]["started_unix"] for st in cross if s[st]["executed"])
+    else:  # an older summary: the stages ran one after the other
+        cross_wall = sum(wall(st) for st in cross)
+
     ev = subprocess.run([*longdpm, "eval", str(run_dir), "--json", *([] if args.synth else ["--se3"])],
                         check=True, capture_output=True, text=True)
     m = json.loads(ev.stdout)
@@ -73,13 +79,14 @@ def main() -> int:
     row = {"tag": args.tag, "log": log.name, "frames": frames, "log_MB": log.stat().st_size / 1e6,
            "MB_per_frame": total / 1e6 / frames, **{f"{st}_MB": b / 1e6 for st, b in sizes.items()},
            **{f"{st}_s": s[st]["seconds"] for st in STAGES},
-           # wall time of each stage, first unit's start to last unit's end (register and associate run two
-           # units at once in `longdpm run`; an older summary without it had one unit at a time)
+           # a stage's wall time is its first unit's start to its last unit's end (`longdpm run` runs register's
+           # and associate's units two at a time, associate's beside register's; an older summary without it
+           # had one unit at a time)
            "register_s_per_pair": wall("register") / max(1, s["register"]["executed"]),
-           "cross_chunk_frames_per_s": frames / (wall("register") + wall("associate") + wall("fuse")),
+           "cross_chunk_frames_per_s": frames / cross_wall,
            # what the stages cost in CPU time (all threads), beside their wall time
            "cross_chunk_cpu_ms_per_frame": 1000 * sum(s[st].get("cpu_seconds", 0.0)
-                                                      for st in ("register", "associate", "fuse")) / frames,
+                                                      for st in cross) / frames,
            "wall_s": run_wall, "ate": m["ate"], "rpe_trans": m["rpe_trans"],
            **{k: m[k] for k in ("tracking_epe", "tracking_epe_cross", "assoc_precision") if k in m}}
     print(json.dumps(row))

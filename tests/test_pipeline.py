@@ -99,6 +99,44 @@ def test_register_param_reexecutes_register_and_dependents(kubric_run, tmp_path,
     assert "register: fresh" in capsys.readouterr().out
 
 
+def test_associate_units_start_beside_register_units_they_do_not_read(kubric_run, monkeypatch, tmp_path):
+    """In `longdpm run` an associate unit starts once its own register pair is committed, beside the register
+    units still running: register's pair 1 waits for associate's pair 0 to start (which a stage-by-stage
+    executor never does, so the wait would time out) and the run still matches the stage-by-stage outputs."""
+    import threading
+
+    from stages.associate import AssociateStage
+    from stages.register import RegisterStage
+    from workflows import driver
+
+    log, run_dir, _ = kubric_run
+    started = threading.Event()
+    waited: list[bool] = []
+    reg, assoc = RegisterStage.run, AssociateStage.run
+
+    def register(stage, ctx):
+        if ctx.unit == "pair-00001":
+            waited.append(started.wait(timeout=60))
+        return reg(stage, ctx)
+
+    def associate(stage, ctx):
+        if ctx.unit == "pair-00000":
+            started.set()
+        return assoc(stage, ctx)
+
+    monkeypatch.setattr(RegisterStage, "run", register)
+    monkeypatch.setattr(AssociateStage, "run", associate)
+    monkeypatch.setattr(driver, "UNIT_THREADS", 2)
+    work = tmp_path / "interleaved"
+    shutil.copytree(run_dir, work, ignore=shutil.ignore_patterns("register", "associate", "fuse"))
+    assert run_cli("run", log, "--out", work) == 0
+    assert waited == [True]
+    for st in ("register", "associate", "fuse"):
+        for p in sorted((run_dir / st).rglob("*")):
+            if p.is_file() and p.name != "manifest.json":
+                assert (work / p.relative_to(run_dir)).read_bytes() == p.read_bytes(), p
+
+
 def test_pair_units_run_side_by_side_with_the_outputs_of_one_at_a_time(kubric_run, monkeypatch, tmp_path):
     """register and associate units run two at a time in `longdpm run` (concurrent_units): their units overlap
     in time, and every register, associate and fuse file is the same byte for byte as with one unit at a time."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
@@ -77,6 +77,8 @@ class VideoJob:
         done = [self.results[r] for r in refs if r in self.results]
         ran = [r for r in done if r.started_unix]  # not the ones skipped for an upstream failure
         executed = sum(1 for r in done if r.ok)
+        first = min((r.started_unix for r in ran), default=0.0)
+        last = max((r.finished_unix for r in ran), default=0.0)
         stage = BY_NAME[name]
         causes = sorted({f"{u.state} ({u.cause})" for u in units if str(u.ref) in refs})
         return {"executed": executed, "cached": len(units) - len(refs),
@@ -84,8 +86,7 @@ class VideoJob:
                 "seconds": round(sum(r.seconds for r in done), 3),
                 "cpu_seconds": round(sum(r.cpu_seconds for r in done), 3),
                 # first start to last end: below ``seconds`` when units ran side by side
-                "wall_seconds": round(max((r.finished_unix for r in ran), default=0.0)
-                                      - min((r.started_unix for r in ran), default=0.0), 3),
+                "wall_seconds": round(last - first, 3), "started_unix": first, "finished_unix": last,
                 "outputs": [str(self.rs.store.unit_dir(name, u.key) / a.filename) for u in units
                             for a in stage.outputs.values()],
                 "causes": causes}
@@ -227,13 +228,14 @@ def drive(jobs: list[VideoJob], executor: Executor, on_result: Callable[[VideoJo
 
 
 UNIT_THREADS = os.cpu_count() or 1
-"""Most units of a ``concurrent_units`` stage the in-process executor runs at once."""
+"""Most units of ``concurrent_units`` stages the in-process executor runs at once."""
 
 
 class InProcessExecutor:
-    """Runs each submitted task at once, in this process, stage by stage in the order given (the plan's dependency
-    order); the units of a ``concurrent_units`` stage run on up to ``UNIT_THREADS`` threads (a unit's outputs do
-    not depend on what runs beside it).
+    """Runs each submitted task at once, in this process, in the order given (the plan's dependency order).
+    Consecutive ``concurrent_units`` stages run as one dependency graph on up to ``UNIT_THREADS`` threads: a unit
+    starts as soon as the units it reads are committed, so associate's first pairs run beside register's last
+    (a unit's outputs do not depend on what runs beside it). Other units run alone.
 
     Errors propagate as they are (one line for a user error at the CLI) once the units already running have
     finished; a stage with one unit hands the progress bar to that unit."""
@@ -243,36 +245,60 @@ class InProcessExecutor:
         self._done: list[tuple[str, UnitResult]] = []
 
     def submit(self, tasks: list[UnitTask], deps: dict[str, list[str]]) -> None:
-        by_stage: dict[str, list[UnitTask]] = {}
+        segments: list[list[UnitTask]] = []  # runs of tasks: one non-concurrent stage, or consecutive concurrent
         for t in tasks:
-            by_stage.setdefault(t.stage, []).append(t)
-        for name, group in by_stage.items():
+            side_by_side = BY_NAME[t.stage].concurrent_units and UNIT_THREADS > 1
+            prev = segments[-1] if segments else None
+            if prev and (prev[-1].stage == t.stage or (side_by_side and BY_NAME[prev[-1].stage].concurrent_units)):
+                prev.append(t)
+            else:
+                segments.append([t])
+        for group in segments:
             if len(group) == 1:
                 self._done.append(self._run(group[0], self.progress))
                 continue
-            self.progress.start(name, len(group))
-            width = min(len(group), UNIT_THREADS) if BY_NAME[name].concurrent_units else 1
-            if width == 1:
+            self.progress.start("+".join(dict.fromkeys(t.stage for t in group)), len(group))
+            if not BY_NAME[group[0].stage].concurrent_units or UNIT_THREADS == 1:
                 for t in group:
                     self._done.append(self._run(t, Progress.disabled()))
                     self.progress.advance()
             else:
-                c0, results = time.process_time(), []
-                with ThreadPoolExecutor(width, thread_name_prefix=f"{name}-unit") as pool:
-                    futures = [pool.submit(self._run, t, Progress.disabled()) for t in group]
-                    try:
-                        for f in as_completed(futures):
-                            results.append(f.result())
-                            self.progress.advance()
-                    except BaseException:  # a failed unit or Ctrl-C: start no other, let the running ones commit
-                        pool.shutdown(wait=True, cancel_futures=True)
-                        raise
-                # each unit's process CPU time counted its neighbours' too: share the stage's among them
-                cpu, wall = time.process_time() - c0, sum(r.seconds for _, r in results)
-                for _, r in results:
-                    r.cpu_seconds = cpu * r.seconds / wall if wall > 0 else cpu / len(results)
-                self._done.extend(results)
+                self._done.extend(self._run_graph(group, deps))
             self.progress.finish()
+
+    def _run_graph(self, group: list[UnitTask], deps: dict[str, list[str]]) -> list[tuple[str, UnitResult]]:
+        """The tasks of ``group`` on up to ``UNIT_THREADS`` threads, each once the tasks of ``group`` it depends on
+        are done, the earliest ready one first."""
+        c0, results = time.process_time(), []
+        waiting = list(group)
+        inside = {t.task_key for t in group}
+        finished: set[str] = set()
+        with ThreadPoolExecutor(min(len(group), UNIT_THREADS), thread_name_prefix="unit") as pool:
+            running: set = set()
+            try:
+                while waiting or running:
+                    for t in [t for t in waiting if all(d in finished or d not in inside
+                                                        for d in deps.get(t.task_key, ()))]:
+                        if len(running) >= UNIT_THREADS:
+                            break
+                        waiting.remove(t)
+                        running.add(pool.submit(self._run, t, Progress.disabled()))
+                    if not running:
+                        raise RuntimeError(f"units {[t.task_key for t in waiting]} wait for units not submitted")
+                    done, running = wait(running, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        key, r = f.result()
+                        results.append((key, r))
+                        finished.add(key)
+                        self.progress.advance()
+            except BaseException:  # a failed unit or Ctrl-C: start no other, let the running ones commit
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
+        # each unit's process CPU time counted its neighbours' too: share the group's among them
+        cpu, wall = time.process_time() - c0, sum(r.seconds for _, r in results)
+        for _, r in results:
+            r.cpu_seconds = cpu * r.seconds / wall if wall > 0 else cpu / len(results)
+        return results
 
     @staticmethod
     def _run(t: UnitTask, progress: Progress) -> tuple[str, UnitResult]:
