@@ -143,11 +143,8 @@ _MAGIC = b"\x89MCAP0\r\n"
 _FOOTER = 1 + 8 + 20  # opcode, record length, summary start, summary offset start, summary crc
 
 
-def summary_offsets(fh) -> tuple[list[int], dict[str, tuple[int, int]]] | None:
-    """(file offsets of the chunks that hold messages, in write order; metadata name -> (offset, length)) from
-    the summary section alone, parsed with struct: what the mcap reader's summary and :func:`read_metadata`
-    give, whose field-by-field parse of a few hundred chunk indexes cost 8 ms per file.
-    None when the file has no footer or summary (it was cut short: a reader that needs the offsets cannot go on)."""
+def _summary_section(fh) -> memoryview | None:
+    """The summary section's records (bytes), or None when the file has no footer or summary."""
     fh.seek(0, 2)
     size = fh.tell()
     if size < 2 * len(_MAGIC) + _FOOTER:
@@ -161,11 +158,28 @@ def summary_offsets(fh) -> tuple[list[int], dict[str, tuple[int, int]]] | None:
     if not 0 < summary_start <= end:
         return None
     fh.seek(summary_start)
-    data = memoryview(fh.read(end - summary_start))
-    chunks, metadata, pos = [], {}, 0
+    return memoryview(fh.read(end - summary_start))
+
+
+def _records(data: memoryview) -> Iterator[tuple[int, int]]:
+    """(opcode, body offset) of each record in ``data``."""
+    pos = 0
     while pos + 9 <= len(data):
         opcode, length = data[pos], struct.unpack_from("<Q", data, pos + 1)[0]
-        body = pos + 9
+        yield opcode, pos + 9
+        pos += 9 + length
+
+
+def summary_offsets(fh) -> tuple[list[int], dict[str, tuple[int, int]]] | None:
+    """(file offsets of the chunks that hold messages, in write order; metadata name -> (offset, length)) from
+    the summary section alone, parsed with struct: what the mcap reader's summary and :func:`read_metadata`
+    give, whose field-by-field parse of a few hundred chunk indexes cost 8 ms per file.
+    None when the file has no footer or summary (it was cut short: a reader that needs the offsets cannot go on)."""
+    data = _summary_section(fh)
+    if data is None:
+        return None
+    chunks, metadata = [], {}
+    for opcode, body in _records(data):
         if opcode == 0x08:  # chunk index: start/end time, chunk start offset, length, message index offsets map
             start, n_bytes = struct.unpack_from("<Q", data, body + 16)[0], struct.unpack_from("<I", data, body + 32)[0]
             if n_bytes:
@@ -173,8 +187,32 @@ def summary_offsets(fh) -> tuple[list[int], dict[str, tuple[int, int]]] | None:
         elif opcode == 0x0D:  # metadata index: offset, length, name
             offset, rec_len, n = struct.unpack_from("<QQI", data, body)
             metadata[bytes(data[body + 20:body + 20 + n]).decode()] = (offset, rec_len)
-        pos = body + length
     return sorted(chunks), metadata
+
+
+def summary_topic_chunks(fh, topics_: set[str]) -> dict[str, dict[int, int]] | None:
+    """topic -> {log time: file offset of the chunk}, for the chunks that hold messages of one of ``topics_``
+    only, keyed by their first message's log time: in a file written one message per chunk
+    (``chunk_per_message``), where each message of those topics is. From the summary section's channel and
+    chunk index records; None when the file has none (cut short)."""
+    data = _summary_section(fh)
+    if data is None:
+        return None
+    ids: dict[int, str] = {}
+    out: dict[str, dict[int, int]] = {t: {} for t in topics_}
+    for opcode, body in _records(data):
+        if opcode == 0x04:  # channel: id, schema id, topic, ...
+            cid, _, n = struct.unpack_from("<HHI", data, body)
+            topic = bytes(data[body + 8:body + 8 + n]).decode()
+            if topic in topics_:
+                ids[cid] = topic
+        elif opcode == 0x08:  # chunk index: message start time, ..., chunk start offset, ..., {channel id: offset}
+            start_time, offset = struct.unpack_from("<Q", data, body)[0], struct.unpack_from("<Q", data, body + 16)[0]
+            (n_bytes,) = struct.unpack_from("<I", data, body + 32)
+            channels = {struct.unpack_from("<H", data, body + 36 + k)[0] for k in range(0, n_bytes, 10)}
+            if len(channels) == 1 and (cid := channels.pop()) in ids:
+                out[ids[cid]][start_time] = offset
+    return out
 
 
 def metadata_at(fh, offset: int) -> dict[str, str]:

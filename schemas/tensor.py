@@ -194,17 +194,21 @@ def _pinhole(K: np.ndarray) -> bool:
                 and K[0, 0] != 0 and K[1, 1] != 0)
 
 
-def _ray_planes(K: np.ndarray, shape: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) float32 normalised ray coordinates (K^-1 [u, v, 1])_x, _y of every pixel (u, v) of a pinhole K.
+def _ray_planes(K: np.ndarray, shape: list[int], pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 normalised ray coordinates (K^-1 [u, v, 1])_x, _y of every pixel (u, v) of a pinhole K
+    (or (n,) of the flat pixel indices ``pixels``: the same values).
 
     In closed form with element-wise operations (no LAPACK inverse, whose last bit may differ between
     machines): the writer and the reader compute the same planes."""
     H, W = shape[:2]
     (fx, s, cx), (_, fy, cy) = np.asarray(K, np.float64)[:2].tolist()
-    u, v = np.arange(W, dtype=np.float64)[None], np.arange(H, dtype=np.float64)[:, None]
+    if pixels is None:
+        u, v = np.arange(W, dtype=np.float64)[None], np.arange(H, dtype=np.float64)[:, None]
+    else:
+        u, v = (pixels % W).astype(np.float64), (pixels // W).astype(np.float64)
     ry = (v - cy) / fy
     rx = (u - cx - s * ry) / fx
-    return rx.astype(np.float32), np.broadcast_to(ry, (H, W)).astype(np.float32)
+    return rx.astype(np.float32), np.broadcast_to(ry, rx.shape).astype(np.float32)
 
 
 def encode_rays(array: np.ndarray, T_chunk_cam: np.ndarray, K: np.ndarray, eps: float = RAYS_EPS,
@@ -239,20 +243,57 @@ def encode_rays(array: np.ndarray, T_chunk_cam: np.ndarray, K: np.ndarray, eps: 
     return _pack(h, _shuffle(planes))
 
 
-def _decode_rays(data, off: int, header: dict[str, Any]) -> np.ndarray:
+def _decode_rays(data, off: int, header: dict[str, Any], pixels: np.ndarray | None = None) -> np.ndarray:
     # element-wise float32 operations only (each exactly rounded, no BLAS or fused multiply-add): the decoded
     # map, the reference of the qdelta maps, is bitwise the same on the writer's and the reader's machines
     shape = header["shape"]
-    planes = _unshuffle(data, off, "<u2", [3, *shape[:2]])
+    if pixels is None:
+        planes = _unshuffle(data, off, "<u2", [3, *shape[:2]])
+        rx, ry = _ray_planes(np.asarray(header["K"]), shape)
+    else:  # the same operations on those pixels' elements (ray planes: the same float64 formula per pixel)
+        n = shape[0] * shape[1]
+        planes = _unshuffle_at(data, off, "<u2", 3 * n, (np.arange(3)[:, None] * n + pixels).ravel()).reshape(3, -1)
+        rx, ry = _ray_planes(np.asarray(header["K"]), shape, pixels)
     z = _f16_to_f32(planes[0])
     eps = np.float32(header["eps"])
-    rx, ry = _ray_planes(np.asarray(header["K"]), shape)
     X = ((rx + planes[1].view("<i2") * eps) * z, (ry + planes[2].view("<i2") * eps) * z, z)
     T = np.asarray(header["T_chunk_cam"], np.float64).astype(np.float32)
-    out = np.empty(shape, np.float32)
+    out = np.empty((*z.shape, 3), np.float32)
     for i in range(3):
         out[..., i] = T[i, 0] * X[0] + T[i, 1] * X[1] + T[i, 2] * X[2] + T[i, 3]
     return out
+
+
+def _unshuffle_at(buf, offset: int, dtype: str, count: int, elements: np.ndarray) -> np.ndarray:
+    """Elements ``elements`` of a byte-shuffled 2-byte array of ``count`` elements (:func:`_unshuffle`'s values)."""
+    planes = np.frombuffer(buf, dtype=np.uint8, count=2 * count, offset=offset).reshape(2, -1)
+    out = planes[1][elements].astype("<u2")
+    out <<= 8
+    out |= planes[0][elements]
+    return out.view(dtype)
+
+
+def decode_pixels(data: bytes, pixels: np.ndarray) -> np.ndarray:
+    """(n, C) float32: the pixels ``pixels`` (n,) (flat indices into the first two axes) of an (H, W, C) map
+    stored ``raw`` (float32), ``f16s`` or ``rays`` (the codecs of a P_i(i)), bit for bit those rows of
+    ``decode_tensor(data)[0].reshape(H * W, C)``, without converting the other pixels (a preview of 3000 of a
+    518x518 map's pixels). Other codecs are decoded whole (a ``qdelta`` map needs its reference: ValueError)."""
+    header, off = read_header(data)
+    codec, shape = header.get("codec", "raw"), header["shape"]
+    if len(shape) != 3:
+        raise ValueError(f"decode_pixels takes an (H, W, C) map, got shape {shape}")
+    n, c = shape[0] * shape[1], shape[2]
+    pixels = np.asarray(pixels, np.intp)
+    if pixels.size and (pixels.min() < 0 or pixels.max() >= n):
+        raise IndexError(f"pixel indices outside the {shape[0]}x{shape[1]} map")
+    if codec == "raw" and np.dtype(header["dtype"]) == np.float32:
+        return np.frombuffer(data, "<f4", count=n * c, offset=off).reshape(n, c)[pixels].astype(np.float32)
+    if codec == "f16s":
+        elements = (pixels[:, None] * c + np.arange(c)).ravel()
+        return _f16_to_f32(_unshuffle_at(data, off, "<u2", n * c, elements)).reshape(len(pixels), c)
+    if codec == "rays":
+        return _decode_rays(data, off, header, pixels)
+    return decode_tensor(data)[0].reshape(n, c)[pixels].astype(np.float32)  # the others: the whole map
 
 
 @lru_cache(maxsize=1)

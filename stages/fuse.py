@@ -9,11 +9,13 @@ Outputs: per-frame camera poses T_world_cam (poses.parquet), chunk-to-world simi
 (chunk_to_world.parquet), global 3D trajectories (tracks.parquet, sorted by track id), and world.mcap with the
 Foxglove channels (decimated coloured cloud per frame, camera transforms, confidence image, calibration, source
 image, trajectories and the camera path as line strips, a decimated static map); dense world points come from
-predict's maps and chunk_to_world (``stages.io.world.world_points``). Dense data streams one chunk at a time: the
-next one is read ahead on a helper thread, and each map row is reduced on the decode threads as it is decoded
-(the reference row to the seeds' tracks and the static map's candidates, an owned P_i(i) to its preview), so two
-chunks' reductions, the next chunk's compressed maps and each decode thread's reused row buffers are in memory at
-most.
+predict's maps and chunk_to_world (``stages.io.world.world_points``). The per-frame previews reuse what predict
+made: its preview cloud mapped to the world (unless ``preview_points`` or ``preview_min_confidence`` ask for
+another grid: those pixels of P_i(i) are decoded), its confidence preview, and the source's own JPEG (other
+images are encoded). Dense data streams one chunk at a time: the next one is read ahead on a helper thread, and
+the reference row is reduced on the decode threads as it is decoded (to the seeds' tracks and the static map's
+candidates), so two chunks' reductions, the next chunk's compressed maps and each decode thread's reused row
+buffers are in memory at most.
 The track samples spill to disk and are sorted one id bucket at a time (``stages.io.tracks``): memory flat in
 video length.
 """
@@ -45,10 +47,11 @@ from stages.io.transforms import read_sim3s
 class FuseParams(StageParams):
     frame_source: Literal["central", "earliest"] = "central"
     """Which chunk places a frame seen by two: the one whose centre is nearest, or the earliest."""
-    preview_points: int = Field(3000, ge=1)
-    """Points per frame in the Foxglove world cloud (a regular pixel grid)."""
-    preview_min_confidence: float = Field(1.0, ge=0)
-    """Preview points need at least this confidence (confidences are >= 1, V-DPM style)."""
+    preview_points: int | None = Field(None, ge=1)
+    """Points per frame in the Foxglove world cloud (a regular pixel grid); None: predict's preview grid
+    (``predict.preview_points``), taken from its preview cloud without decoding a map."""
+    preview_min_confidence: float = Field(0.0, ge=0)
+    """Preview points need at least this confidence (confidences are >= 1, V-DPM style); 0 keeps every point."""
     boundary_window: int = Field(4, ge=0)
     """B: frames around each junction where linked tracks are re-solved for continuity (eq. 8); 0 = hard switch."""
     lambda_sm: float = Field(1.0, ge=0)
@@ -65,7 +68,7 @@ class FuseParams(StageParams):
 
 class FuseStage(Stage):
     name = "fuse"
-    version = "5"
+    version = "6"
     Params = FuseParams
     upstream = ("chunk", "predict", "register", "associate")
     unit_kind = "video"
@@ -75,7 +78,7 @@ class FuseStage(Stage):
                "world": ArtifactSpec("world.mcap", "mcap", "Foxglove view: clouds, cameras, images, tracks")}
 
     def run(self, ctx: StageContext) -> dict:
-        from stages.io.pointmaps import DECODE_THREADS, confidence_image, preview_indices, read_cameras, read_rows
+        from stages.io.pointmaps import DECODE_THREADS, preview_indices, read_cameras, read_own_previews, read_rows
         from stages.io.source_log import SourceLog
         from stages.io.tracks import TrackSpill
 
@@ -97,10 +100,17 @@ class FuseStage(Stage):
                         ctx.source.calibration_topic)
         ctx.progress.start("fuse", K_chunks)
 
+        # the world cloud is predict's preview cloud mapped to the world, unless it is another grid or filtered
+        n_preview = p.preview_points
+        if n_preview is None and p.preview_min_confidence > 0:
+            n_preview = int(ctx.store.manifest("predict", "chunk-00000").params.get("preview_points", 4000))
+        grid = None if n_preview is None else (lambda h, w: preview_indices(h, w, n_preview))
+
         def load(k: int, static: bool, pool: ThreadPoolExecutor):
-            """Chunk k's cameras, source frames and what fuse takes from its maps, each map row reduced on
-            ``pool`` as it is decoded (only a few rows are in memory at a time): the reference row's tracks at
-            the seeds (and its static-map candidates when ``static``), each owned frame's preview and C_i(i)."""
+            """Chunk k's cameras and what fuse takes from its maps and source frames, decoded on ``pool`` (a
+            few maps in memory at a time): the reference row reduced to the seeds' tracks (and its static-map
+            candidates with the reference frame's colours when ``static``); per owned frame its preview cloud
+            in the world frame, the confidence preview predict made of it and its source image as JPEG."""
             mine = [int(f) for f in np.flatnonzero(owner == k)]
             unit = f"chunk-{k:05d}"
             cam_frames, _, T_chunk_cam, K = read_cameras(ctx.input("predict", unit, "cameras.parquet"))
@@ -108,58 +118,65 @@ class FuseStage(Stage):
             S, nodes = S_world[k], seeds[k]
 
             def reduce(row: dict, i: int) -> dict:
-                out = {}
-                if i == s_k:
-                    ref = [row[t] for t in range(s_k, e_k + 1)]
-                    out["pos"] = np.stack([S.apply(P.reshape(-1, 3)[nodes]) for P, _ in ref], axis=1)
-                    out["conf"] = np.stack([C.reshape(-1)[nodes] for _, C in ref], axis=1)
-                    out["static"] = static_candidates(S, ref, STATIC_REL) if static else None
-                if i in mine:
-                    pts_chunk, conf = row[i]
-                    idx = preview_indices(*conf.shape, p.preview_points)
-                    idx = idx[conf.reshape(-1)[idx] >= p.preview_min_confidence]
-                    # Only the preview is mapped: dense world points come from stages.io.world.world_points.
-                    out["preview"] = idx, S.apply(pts_chunk.reshape(-1, 3)[idx]).astype(np.float32), conf
-                return out
+                ref = [row[t] for t in range(s_k, e_k + 1)]
+                return {"pos": np.stack([S.apply(P.reshape(-1, 3)[nodes]) for P, _ in ref], axis=1),
+                        "conf": np.stack([C.reshape(-1)[nodes] for _, C in ref], axis=1),
+                        "static": static_candidates(S, ref, STATIC_REL) if static else None,
+                        "shape": ref[0][0].shape[:2]}
 
-            rows = {s_k: list(range(s_k, e_k + 1)), **{f: [f] for f in mine if f != s_k}}
-            pending = read_rows(ctx.input("predict", unit, "pointmaps.mcap"), rows, reduce, pool)
+            maps = ctx.input("predict", unit, "pointmaps.mcap")
+            pending = read_rows(maps, {s_k: list(range(s_k, e_k + 1))}, reduce, pool)
+            # Only the previews are mapped: dense world points come from stages.io.world.world_points.
+            own = read_own_previews(maps, mine, pool, grid)
             # from s_k, not the first owned frame: the static map takes the reference frame's colours
-            src = {f.log_time_ns: f for f in log.read_frames(int(times[s_k]), int(times[mine[-1]]), depth=False)}
-            return mine, cam_frames, T_chunk_cam, K, {i: f.result() for i, f in pending.items()}, src
+            images = {im.log_time_ns: im for im in log.read_images(int(times[s_k]), int(times[mine[-1]]))}
+            ref = pending[s_k].result()
+            H, W = ref["shape"]
+            reference = images.get(int(times[s_k])) if static else None
+            ref["static_rgb"] = None if reference is None else reference.rgb()
+            clouds, jpegs = {}, {}
+            for f in mine:
+                pv, im = own[f].result(), images.get(int(times[f]))
+                rgb = pv.rgb  # predict's preview cloud is coloured
+                if pv.pixels is not None:
+                    keep = pv.confidence >= p.preview_min_confidence
+                    pv.points_xyz_chunk = pv.points_xyz_chunk[keep]
+                    rgb = None if im is None else im.rgb().reshape(-1, 3)[pv.pixels[keep]]
+                n = len(pv.points_xyz_chunk)
+                clouds[f] = (S.apply(pv.points_xyz_chunk).astype(np.float32),
+                             np.full((n, 3), 200, np.uint8) if rgb is None else rgb, pv.confidence_image)
+                # the source's own JPEG as it is; other images (or none: grey) encoded
+                jpegs[f] = im.jpeg if im is not None and im.jpeg is not None else _jpeg(
+                    im.rgb() if im is not None else np.full((H, W, 3), 200, np.uint8))
+            return mine, cam_frames, T_chunk_cam, K, ref, clouds, jpegs
 
         with McapArtifactWriter(ctx.out / "world.mcap", provenance=ctx.provenance(self.name)) as w, \
                 ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(DECODE_THREADS) as pool:
             # chunk k + 1 is read while chunk k is fused (see the module docstring for what is in memory)
             ahead = reader.submit(load, 0, not static_map.full, pool)
             for k in range(K_chunks):
-                mine, cam_frames, T_chunk_cam, K, reduced, src = ahead.result()
+                mine, cam_frames, T_chunk_cam, K, ref, clouds, jpegs = ahead.result()
                 if k + 1 < K_chunks:
                     # whether chunk k + 1 needs static candidates is decided before chunk k is merged: at most
                     # one chunk's are computed for a map that is then full, and the outcome is deterministic
                     ahead = reader.submit(load, k + 1, not static_map.full, pool)
                 row = {int(f): j for j, f in enumerate(cam_frames)}
-                s_k = ranges[k][0]
-                ref = reduced[s_k]
                 for done in tracks.add(k, ids[k], ref["pos"], ref["conf"],
                                        links[k - 1] if k else (np.zeros(0, int),) * 2):
                     spill.add(done)
                 if ref["static"] is not None:
-                    static_map.add(ref["static"], src.get(int(times[s_k])))
+                    static_map.add(ref["static"], ref["static_rgb"])
+                H, W = ref["shape"]
                 for f in mine:
                     j, lt = row[f], int(times[f])
                     T_world_cam[f] = S_world[k].apply_to_pose(T_chunk_cam[j])
-                    idx, pts, conf = reduced[f]["preview"]
-                    H, W = conf.shape
-                    rgb = src[lt].rgb if lt in src else np.full((H, W, 3), 200, np.uint8)
-                    w.protobuf(topics.WORLD_CLOUD, fx.point_cloud(pts,
-                                                                  rgb.reshape(-1, 3)[idx], WORLD_FRAME, lt), lt)
+                    pts, rgb, conf_image = clouds[f]
+                    w.protobuf(topics.WORLD_CLOUD, fx.point_cloud(pts, rgb, WORLD_FRAME, lt), lt)
                     w.protobuf(topics.WORLD_CAMERA, fx.frame_transform(T_world_cam[f], WORLD_FRAME, CAMERA_FRAME,
                                                                        lt), lt)
-                    w.protobuf(topics.WORLD_CONFIDENCE_IMAGE, confidence_image(conf, lt), lt)
+                    w.protobuf(topics.WORLD_CONFIDENCE_IMAGE, conf_image, lt)
                     w.protobuf(topics.WORLD_CALIBRATION, fx.camera_calibration(K[j], W, H, CAMERA_FRAME, lt), lt)
-                    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
-                    w.protobuf(topics.WORLD_IMAGE, fx.compressed_image(jpg.tobytes(), "jpeg", CAMERA_FRAME, lt), lt)
+                    w.protobuf(topics.WORLD_IMAGE, fx.compressed_image(jpegs[f], "jpeg", CAMERA_FRAME, lt), lt)
                 ctx.progress.advance()
             for done in tracks.finish():
                 spill.add(done)
@@ -212,6 +229,12 @@ class FuseStage(Stage):
         w.protobuf(topics.WORLD_STATIC_MAP, fx.point_cloud(pts, rgb, WORLD_FRAME, lt0), lt0)
 
 
+def _jpeg(rgb: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB as a quality-90 JPEG."""
+    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    return jpg.tobytes()
+
+
 STATIC_REL = 0.01
 """A reference pixel joins the static map when its track moves less than this fraction of its depth over the
 chunk."""
@@ -232,16 +255,16 @@ class VoxelMap:
     def full(self) -> bool:
         return self.limit == 0 or len(self._seen) >= self.limit
 
-    def add(self, candidates: StaticCandidates, frame) -> None:
-        """Merge one chunk's candidates (chunks in order: the first point of a voxel stays); ``frame`` is the
-        chunk's reference source frame (colours; None: grey)."""
+    def add(self, candidates: StaticCandidates, rgb: np.ndarray | None) -> None:
+        """Merge one chunk's candidates (chunks in order: the first point of a voxel stays); ``rgb`` (H, W, 3)
+        uint8 is the chunk's reference source image (colours; None: grey)."""
         if self.full:
             return
         world = candidates.points_xyz_world
         if self.voxel is None:
             self.voxel = (VOXEL_REL * float(np.median(candidates.depth_world))
                           if len(world) else 1.0)
-        rgb = (frame.rgb.reshape(-1, 3)[candidates.pixel] if frame is not None
+        rgb = (rgb.reshape(-1, 3)[candidates.pixel] if rgb is not None
                else np.full((len(world), 3), 200, np.uint8))
         keys = np.floor(world / self.voxel)
         inside = all3(np.abs(keys) < self._HALF)

@@ -129,7 +129,7 @@ def test_fuse_param_after_gc_reexecutes_only_fuse(work, tmp_path, capsys):
     summary = tmp_path / "s.json"
     assert run_cli("run", log, "--out", run, "--set", "fuse.preview_points=1000", "--summary-json", summary) == 0
     assert executed(summary) == {"chunk": 0, "predict": 0, "register": 0, "associate": 0, "fuse": 1}
-    assert "fuse.preview_points 3000 -> 1000" in capsys.readouterr().out
+    assert "fuse.preview_points None -> 1000" in capsys.readouterr().out
     assert RunStore(run).manifest("predict", "chunk-00000").extra["kept"] == "results"
 
 

@@ -79,7 +79,38 @@ def test_fuse_param_reexecutes_only_fuse(kubric_run, monkeypatch, tmp_path, caps
     assert counter.calls == 0
     assert {k: v["executed"] for k, v in s.items()} == {"chunk": 0, "predict": 0, "register": 0, "associate": 0,
                                                         "fuse": 1}
-    assert "fuse.preview_points 3000 -> 500" in capsys.readouterr().out
+    assert "fuse.preview_points None -> 500" in capsys.readouterr().out
+
+
+def test_world_cloud_reuses_predicts_preview_and_a_grid_of_its_own_agrees(kubric_run, tmp_path):
+    """By default the world cloud is predict's preview cloud mapped to the world (no map decoded); a grid of
+    fuse's own (here predict's size, so the same pixels) decodes those pixels of P_i(i) and colours them from the
+    source image: the same points within the maps' error bound, the same colours. A higher confidence floor
+    keeps fewer points."""
+    from schemas import topics
+    from schemas.foxglove import POINT_DTYPE
+    from schemas.mcap_io import iter_decoded
+
+    log, run_dir, _ = kubric_run
+
+    def clouds(run):
+        return [np.frombuffer(m.data, POINT_DTYPE)
+                for _, _, m in iter_decoded(run / "fuse/video/world.mcap", [topics.WORLD_CLOUD])]
+
+    runs = {}
+    for name, sets in (("grid", ["fuse.preview_points=4000"]), ("floor", ["fuse.preview_min_confidence=1.5"])):
+        work = tmp_path / name
+        shutil.copytree(run_dir, work, ignore=shutil.ignore_patterns("fuse"))
+        assert run_cli("run", log, "--out", work, *[x for s in sets for x in ("--set", s)]) == 0
+        runs[name] = clouds(work)
+    default = clouds(run_dir)
+    assert len(default) == len(runs["grid"]) > 10
+    for a, b in zip(default, runs["grid"]):
+        xyz = lambda c: np.stack([c["x"], c["y"], c["z"]], -1).astype(np.float64)  # noqa: E731
+        assert len(a) == len(b) > 100
+        assert np.all(np.linalg.norm(xyz(a) - xyz(b), axis=1) <= 2e-3 * np.linalg.norm(xyz(a), axis=1) + 1e-6)
+        assert all(np.array_equal(a[c], b[c]) for c in ("red", "green", "blue"))
+    assert sum(map(len, runs["floor"])) < sum(map(len, default))
 
 
 def test_register_param_reexecutes_register_and_dependents(kubric_run, tmp_path, capsys):

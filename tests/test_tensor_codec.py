@@ -113,6 +113,35 @@ def test_rays_error_bound(depth, lateral, seed):
         assert np.all(np.abs(y - P) <= 2.0 ** -11 * np.abs(P) + 2.0 ** -25)  # raw: exact
 
 
+@settings(max_examples=40, deadline=None)
+@given(depth=st.sampled_from([1e-3, 0.5, 4.0, 2e4, 1e6]), lateral=st.sampled_from([0.0, 0.3, 200.0]),
+       codec=st.sampled_from(["rays", "f16s", "raw"]), n=st.sampled_from([0, 1, 50, 10_000]),
+       seed=st.integers(0, 2**31 - 1))
+def test_a_pixel_subset_decodes_bit_for_bit_as_those_pixels_of_the_whole_map(depth, lateral, codec, n, seed):
+    """decode_pixels (fuse's previews) gives the same float32 bits as the full decode at those pixels, for every
+    codec a P_i(i) may have (including rays' and f16s' fall-backs: a depth beyond float16 is stored raw)."""
+    from schemas.tensor import decode_pixels, encode_rays
+
+    P, T, K, _ = camera_map(seed, depth, lateral)
+    data = {"rays": lambda: encode_rays(P, T, K), "f16s": lambda: encode_f16(P), "raw": lambda: encode_tensor(P)}[codec]()
+    pixels = np.random.default_rng(seed).integers(0, P.shape[0] * P.shape[1], n)
+    full = decode_tensor(data)[0].reshape(-1, 3)[pixels]
+    part = decode_pixels(data, pixels)
+    assert part.dtype == np.float32 and part.shape == (n, 3)
+    assert np.array_equal(part.view(np.uint32), full.view(np.uint32))
+
+
+def test_a_pixel_subset_checks_its_pixels_and_decodes_other_codecs_whole():
+    from schemas.tensor import decode_pixels, encode_logq
+
+    P = np.full((4, 5, 3), 1.5, np.float32)
+    with pytest.raises(IndexError):
+        decode_pixels(encode_f16(P), np.array([20]))
+    assert np.array_equal(decode_pixels(encode_logq(P), np.array([3, 0])), decode_tensor(encode_logq(P))[0].reshape(-1, 3)[[3, 0]])
+    with pytest.raises(ValueError, match="reference"):
+        decode_pixels(encode_qdelta(P + 0.01, P), np.array([0]))
+
+
 def test_rays_on_their_rays_store_only_depth_and_fall_back_behind_the_camera():
     import zstandard
 

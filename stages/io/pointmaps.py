@@ -17,6 +17,7 @@ import json
 import struct
 import threading
 from collections import deque
+from dataclasses import dataclass
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -31,9 +32,9 @@ from schemas import foxglove as fx
 from schemas import topics
 from schemas.frames import CAMERA_FRAME, chunk_frame
 from schemas.mcap_io import (McapArtifactWriter, chunk_payloads, metadata_at, read_chunk, read_metadata,
-                             summary_offsets)
+                             summary_offsets, summary_topic_chunks)
 from schemas.tensor import (QDELTA_EPS, decode_tensor, encode_f16, encode_logq, encode_qdelta, encode_rays,
-                            encode_tensor, qdelta_step)
+                            encode_tensor, qdelta_step, read_header)
 
 INDEX_METADATA = "longdpm.pointmap_index"
 LAYOUT_VERSION = "2"
@@ -304,6 +305,80 @@ def read_rows(path: Path, rows: dict[int, list[int]], reduce: Callable[[dict, in
             points = [record("points", i, t) for t in targets]
             conf = [record("confidence", i, t) for t in targets]
             futures[i] = pool.submit(job, i, list(targets), points, conf)
+        return futures
+
+
+@dataclass
+class FramePreview:
+    """What fuse shows of one frame (:func:`read_own_previews`)."""
+
+    points_xyz_chunk: np.ndarray
+    """(n, 3) float32 preview points of P_i(i), chunk frame."""
+    rgb: np.ndarray | None
+    """(n, 3) uint8 their colours (predict's preview cloud), or None (read at ``pixels``: the caller colours)."""
+    pixels: np.ndarray | None
+    """(n,) their flat pixel indices when read at given pixels, else None."""
+    confidence: np.ndarray | None
+    """(n,) float32 C_i(i) at ``pixels``, or None."""
+    confidence_image: object
+    """The ``foxglove.CompressedImage`` confidence preview predict made of C_i(i)."""
+
+
+def read_own_previews(path: Path, frames: list[int], pool: ThreadPoolExecutor,
+                      pixels: Callable[[int, int], np.ndarray] | None = None) -> dict[int, Future]:
+    """Source frame i -> a future of its :class:`FramePreview` for each i of ``frames``, decoded on ``pool`` (the
+    file is read on this thread). Without ``pixels`` the points are predict's preview cloud (no map decoded);
+    with it, the pixels ``pixels(H, W)`` of P_i(i) (only those converted: :func:`schemas.tensor.decode_pixels`)
+    and of C_i(i)."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+
+    from schemas.tensor import decode_pixels
+
+    wanted = {topics.PRED_CONFIDENCE_IMAGE} | ({topics.PRED_CLOUD} if pixels is None else set())
+    with open(path, "rb") as fh:
+        index, offsets = open_index(fh, path)
+        where = {(kind, i): (lt, n) for kind, i, t, lt, n in index if i == t}
+        by_time = summary_topic_chunks(fh, wanted)
+
+        def message(cls, record):
+            msg = cls()
+            msg.ParseFromString(bytes(chunk_payloads(record)[0]))
+            return msg
+
+        def job(i: int, records: dict) -> FramePreview:
+            try:
+                image = message(CompressedImage, records["image"])
+                if pixels is None:
+                    cloud = message(PointCloud, records["cloud"])
+                    if cloud.point_stride != fx.POINT_DTYPE.itemsize:
+                        raise ValueError(f"a preview cloud of stride {cloud.point_stride}, not our point layout")
+                    pts = np.frombuffer(cloud.data, fx.POINT_DTYPE)
+                    return FramePreview(np.stack([pts["x"], pts["y"], pts["z"]], -1),
+                                        np.stack([pts["red"], pts["green"], pts["blue"]], -1), None, None, image)
+                (p,) = chunk_payloads(records["points"])
+                H, W = read_header(p)[0]["shape"][:2]
+                idx = pixels(H, W)
+                (c,) = chunk_payloads(records["confidence"])
+                return FramePreview(decode_pixels(p, idx), None, idx, decode_tensor(c)[0].reshape(-1)[idx], image)
+            except UNREADABLE as e:
+                raise corrupt(path, f"the preview of frame {i}", e) from e
+
+        futures = {}
+        for i in frames:
+            if ("points", i) not in where or ("confidence", i) not in where:
+                raise ArtifactError(f"{path} has no P_{i}({i}); rerun `longdpm run` to recompute predict")
+            lt = where[("points", i)][0]
+            chunks = {"image": by_time[topics.PRED_CONFIDENCE_IMAGE].get(lt)}
+            if pixels is None:
+                chunks["cloud"] = by_time[topics.PRED_CLOUD].get(lt)
+            else:
+                chunks.update({kind: offsets[where[(kind, i)][1]] for kind in ("points", "confidence")})
+            if None in chunks.values():
+                raise ArtifactError(f"{path} has no Foxglove preview of frame {i}; rerun `longdpm run` to "
+                                    "recompute predict")
+            futures[i] = pool.submit(job, i, {kind: _read_record(fh, off, path, f"{kind} of frame {i}")
+                                              for kind, off in chunks.items()})
         return futures
 
 

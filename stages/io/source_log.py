@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import struct
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -33,7 +34,7 @@ from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from pipeline.errors import InputError
 from stages.io.image_messages import (COLOUR_ENCODINGS, COMPRESSED_SCHEMAS, DEPTH_ENCODINGS, RAW_SCHEMAS, colour_array,
-                                      depth_array, field)
+                                      depth_array, field, payload)
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 IGNORED_PREFIXES = ("/gt/", "/longdpm/")
@@ -65,6 +66,19 @@ class Frame:
     rgb: np.ndarray
     depth_m: np.ndarray | None
     K: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class SourceImage:
+    """One colour message of the log (:meth:`SourceLog.read_images`): ``jpeg`` its payload when it is a JPEG file
+    (else None); ``rgb()`` decodes it to (H, W, 3) uint8 RGB."""
+
+    log_time_ns: int
+    jpeg: bytes | None
+    _decode: Callable[[], np.ndarray]
+
+    def rgb(self) -> np.ndarray:
+        return self._decode()
 
 
 @dataclass(frozen=True)
@@ -162,6 +176,28 @@ class SourceLog:
                         f"with depth aligned to the colour camera (e.g. an aligned_depth_to_color topic)")
             frames.append(Frame(log_time_ns=int(t), rgb=rgb, depth_m=depth, K=self._K_at(t, rgb.shape)))
         return frames
+
+    def read_images(self, start_ns: int, end_ns: int) -> list["SourceImage"]:
+        """The colour messages with ``start_ns <= log_time_ns <= end_ns`` in time order, not decoded yet: each
+        keeps its JPEG payload when it is one (``jpeg``, for a viewer that shows it as it is) and decodes its
+        pixels on demand (``rgb()``, as :meth:`read_frames` does)."""
+        if end_ns < start_ns:
+            return []
+        topic = self.selection.image_topic
+        info = self._channels[topic]
+        out = []
+        for _, _, message in self._iter([topic], start_ns, end_ns):
+            if not start_ns <= message.log_time <= end_ns:
+                continue
+            jpeg = None
+            if info.schema_name in COMPRESSED_SCHEMAS:
+                try:
+                    data = payload(self._decoder(info.id)(message.data))
+                except Exception as exc:
+                    raise self._undecodable(topic, info.schema_name, message.log_time, exc) from exc
+                jpeg = data if data[:3] == b"\xff\xd8\xff" else None  # the JPEG start-of-image marker
+            out.append(SourceImage(int(message.log_time), jpeg, partial(self._decode, topic, message)))
+        return out
 
     def image_size(self) -> tuple[int, int]:
         """(width, height) of the first frame."""
