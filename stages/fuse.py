@@ -14,8 +14,8 @@ made: its preview cloud mapped to the world (unless ``preview_points`` or ``prev
 another grid: those pixels of P_i(i) are decoded), its confidence preview, and the source's own JPEG (other
 images are encoded). Dense data streams one chunk at a time: the next one is read ahead on a helper thread, and
 the reference row is reduced on the decode threads as it is decoded (to the seeds' tracks and the static map's
-candidates), so two chunks' reductions, the next chunk's compressed maps and each decode thread's reused row
-buffers are in memory at most.
+candidates), two chunks' rows at a time, one per decode thread; so three chunks' reductions, two chunks'
+compressed reference rows and each decode thread's reused row buffers are in memory at most.
 The track samples spill to disk and are sorted one id bucket at a time (``stages.io.tracks``): memory flat in
 video length.
 """
@@ -106,14 +106,11 @@ class FuseStage(Stage):
             n_preview = int(ctx.store.manifest("predict", "chunk-00000").params.get("preview_points", 4000))
         grid = None if n_preview is None else (lambda h, w: preview_indices(h, w, n_preview))
 
-        def load(k: int, static: bool, pool: ThreadPoolExecutor):
-            """Chunk k's cameras and what fuse takes from its maps and source frames, decoded on ``pool`` (a
-            few maps in memory at a time): the reference row reduced to the seeds' tracks (and its static-map
-            candidates with the reference frame's colours when ``static``); per owned frame its preview cloud
-            in the world frame, the confidence preview predict made of it and its source image as JPEG."""
+        def start(k: int, static: bool, pool: ThreadPoolExecutor) -> tuple:
+            """Queue chunk k's decoding on ``pool``: the reference row reduced to the seeds' tracks (and its
+            static-map candidates when ``static``), each owned frame's preview (read here, decoded there)."""
             mine = [int(f) for f in np.flatnonzero(owner == k)]
             unit = f"chunk-{k:05d}"
-            cam_frames, _, T_chunk_cam, K = read_cameras(ctx.input("predict", unit, "cameras.parquet"))
             s_k, e_k = ranges[k]
             S, nodes = S_world[k], seeds[k]
 
@@ -125,12 +122,19 @@ class FuseStage(Stage):
                         "shape": ref[0][0].shape[:2]}
 
             maps = ctx.input("predict", unit, "pointmaps.mcap")
-            pending = read_rows(maps, {s_k: list(range(s_k, e_k + 1))}, reduce, pool)
+            pending = read_rows(maps, {s_k: list(range(s_k, e_k + 1))}, reduce, pool)[s_k]
             # Only the previews are mapped: dense world points come from stages.io.world.world_points.
-            own = read_own_previews(maps, mine, pool, grid)
+            return k, static, mine, pending, read_own_previews(maps, mine, pool, grid)
+
+        def finish(started: tuple) -> tuple:
+            """Chunk k's cameras, reduced reference row and, per owned frame, its preview cloud in the world
+            frame, the confidence preview predict made of it and its source image as JPEG."""
+            k, static, mine, pending, own = started
+            s_k, S = ranges[k][0], S_world[k]
+            cam_frames, _, T_chunk_cam, K = read_cameras(ctx.input("predict", f"chunk-{k:05d}", "cameras.parquet"))
             # from s_k, not the first owned frame: the static map takes the reference frame's colours
             images = {im.log_time_ns: im for im in log.read_images(int(times[s_k]), int(times[mine[-1]]))}
-            ref = pending[s_k].result()
+            ref = pending.result()
             H, W = ref["shape"]
             reference = images.get(int(times[s_k])) if static else None
             ref["static_rgb"] = None if reference is None else reference.rgb()
@@ -152,14 +156,19 @@ class FuseStage(Stage):
 
         with McapArtifactWriter(ctx.out / "world.mcap", provenance=ctx.provenance(self.name)) as w, \
                 ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(DECODE_THREADS) as pool:
-            # chunk k + 1 is read while chunk k is fused (see the module docstring for what is in memory)
-            ahead = reader.submit(load, 0, not static_map.full, pool)
+            # The reader thread queues chunk k + 2's decoding and finishes chunk k + 1 while chunk k is fused:
+            # the decode threads work on two chunks' reference rows, one each (see the module docstring for
+            # what is in memory).
+            started = {k: reader.submit(start, k, not static_map.full, pool) for k in range(min(2, K_chunks))}
+            ahead = reader.submit(lambda f=started.pop(0): finish(f.result()))
             for k in range(K_chunks):
                 mine, cam_frames, T_chunk_cam, K, ref, clouds, jpegs = ahead.result()
+                # whether chunk k + 2 needs static candidates is decided before chunk k is merged: candidates
+                # computed for a map that is full by then are not used, so the outcome is deterministic
+                if k + 2 < K_chunks:
+                    started[k + 2] = reader.submit(start, k + 2, not static_map.full, pool)
                 if k + 1 < K_chunks:
-                    # whether chunk k + 1 needs static candidates is decided before chunk k is merged: at most
-                    # one chunk's are computed for a map that is then full, and the outcome is deterministic
-                    ahead = reader.submit(load, k + 1, not static_map.full, pool)
+                    ahead = reader.submit(lambda f=started.pop(k + 1): finish(f.result()))
                 row = {int(f): j for j, f in enumerate(cam_frames)}
                 for done in tracks.add(k, ids[k], ref["pos"], ref["conf"],
                                        links[k - 1] if k else (np.zeros(0, int),) * 2):
