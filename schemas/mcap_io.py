@@ -199,7 +199,7 @@ def summary_topic_chunks(fh, topics_: set[str]) -> dict[str, dict[int, int]] | N
     if data is None:
         return None
     ids: dict[int, str] = {}
-    out: dict[str, dict[int, int]] = {t: {} for t in topics_}
+    chunks: list[tuple[int, int, int]] = []  # (channel id, start time, offset) of the one-channel chunks
     for opcode, body in _records(data):
         if opcode == 0x04:  # channel: id, schema id, topic, ...
             cid, _, n = struct.unpack_from("<HHI", data, body)
@@ -210,8 +210,12 @@ def summary_topic_chunks(fh, topics_: set[str]) -> dict[str, dict[int, int]] | N
             start_time, offset = struct.unpack_from("<Q", data, body)[0], struct.unpack_from("<Q", data, body + 16)[0]
             (n_bytes,) = struct.unpack_from("<I", data, body + 32)
             channels = {struct.unpack_from("<H", data, body + 36 + k)[0] for k in range(0, n_bytes, 10)}
-            if len(channels) == 1 and (cid := channels.pop()) in ids:
-                out[ids[cid]][start_time] = offset
+            if len(channels) == 1:
+                chunks.append((channels.pop(), start_time, offset))
+    out: dict[str, dict[int, int]] = {t: {} for t in topics_}
+    for cid, start_time, offset in chunks:  # channels may come after the chunk indexes
+        if cid in ids:
+            out[ids[cid]][start_time] = offset
     return out
 
 

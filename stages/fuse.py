@@ -12,10 +12,11 @@ image, trajectories and the camera path as line strips, a decimated static map);
 predict's maps and chunk_to_world (``stages.io.world.world_points``). The per-frame previews reuse what predict
 made: its preview cloud mapped to the world (unless ``preview_points`` or ``preview_min_confidence`` ask for
 another grid: those pixels of P_i(i) are decoded), its confidence preview, and the source's own JPEG (other
-images are encoded). Dense data streams one chunk at a time: the next one is read ahead on a helper thread, and
-the reference row is reduced on the decode threads as it is decoded (to the seeds' tracks and the static map's
-candidates), two chunks' rows at a time, one per decode thread; so three chunks' reductions, two chunks'
-compressed reference rows and each decode thread's reused row buffers are in memory at most.
+images are encoded). Dense data streams one chunk at a time: a helper thread reads the next two ahead, and the
+reference row is reduced on the decode threads as it is decoded (to the seeds' tracks and the static map's
+candidates), two chunks' rows at a time, one per decode thread. In memory at most: three chunks' reductions and
+previews (with the source frames' JPEGs and a decoded reference image each), two chunks' compressed reference
+rows and preview records, and each decode thread's reused row buffers.
 The track samples spill to disk and are sorted one id bucket at a time (``stages.io.tracks``): memory flat in
 video length.
 """
@@ -51,7 +52,9 @@ class FuseParams(StageParams):
     """Points per frame in the Foxglove world cloud (a regular pixel grid); None: predict's preview grid
     (``predict.preview_points``), taken from its preview cloud without decoding a map."""
     preview_min_confidence: float = Field(0.0, ge=0)
-    """Preview points need at least this confidence (confidences are >= 1, V-DPM style); 0 keeps every point."""
+    """Preview points need at least this confidence (confidences are >= 1, V-DPM style); 0 keeps every point.
+    Above 0, fuse decodes the grid's pixels of P_i(i) and C_i(i) (predict's grid unless ``preview_points``) and
+    colours them from the source image, instead of reusing predict's preview cloud."""
     boundary_window: int = Field(4, ge=0)
     """B: frames around each junction where linked tracks are re-solved for continuity (eq. 8); 0 = hard switch."""
     lambda_sm: float = Field(1.0, ge=0)
@@ -126,10 +129,10 @@ class FuseStage(Stage):
             # Only the previews are mapped: dense world points come from stages.io.world.world_points.
             return k, static, mine, pending, read_own_previews(maps, mine, pool, grid)
 
-        def finish(started: tuple) -> tuple:
+        def finish(queued: tuple) -> tuple:
             """Chunk k's cameras, reduced reference row and, per owned frame, its preview cloud in the world
             frame, the confidence preview predict made of it and its source image as JPEG."""
-            k, static, mine, pending, own = started
+            k, static, mine, pending, own = queued
             s_k, S = ranges[k][0], S_world[k]
             cam_frames, _, T_chunk_cam, K = read_cameras(ctx.input("predict", f"chunk-{k:05d}", "cameras.parquet"))
             # from s_k, not the first owned frame: the static map takes the reference frame's colours
@@ -141,17 +144,19 @@ class FuseStage(Stage):
             clouds, jpegs = {}, {}
             for f in mine:
                 pv, im = own[f].result(), images.get(int(times[f]))
+                # decoded only where needed: a grid of fuse's own, or an image that is not a JPEG
+                pixels = None if im is None or (pv.pixels is None and im.jpeg is not None) else im.rgb()
                 rgb = pv.rgb  # predict's preview cloud is coloured
                 if pv.pixels is not None:
                     keep = pv.confidence >= p.preview_min_confidence
                     pv.points_xyz_chunk = pv.points_xyz_chunk[keep]
-                    rgb = None if im is None else im.rgb().reshape(-1, 3)[pv.pixels[keep]]
+                    rgb = None if pixels is None else pixels.reshape(-1, 3)[pv.pixels[keep]]
                 n = len(pv.points_xyz_chunk)
                 clouds[f] = (S.apply(pv.points_xyz_chunk).astype(np.float32),
                              np.full((n, 3), 200, np.uint8) if rgb is None else rgb, pv.confidence_image)
                 # the source's own JPEG as it is; other images (or none: grey) encoded
                 jpegs[f] = im.jpeg if im is not None and im.jpeg is not None else _jpeg(
-                    im.rgb() if im is not None else np.full((H, W, 3), 200, np.uint8))
+                    pixels if pixels is not None else np.full((H, W, 3), 200, np.uint8))
             return mine, cam_frames, T_chunk_cam, K, ref, clouds, jpegs
 
         with McapArtifactWriter(ctx.out / "world.mcap", provenance=ctx.provenance(self.name)) as w, \

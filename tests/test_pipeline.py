@@ -82,6 +82,56 @@ def test_fuse_param_reexecutes_only_fuse(kubric_run, monkeypatch, tmp_path, caps
     assert "fuse.preview_points None -> 500" in capsys.readouterr().out
 
 
+def test_world_images_are_the_logs_jpegs_and_predicts_confidence_previews(kubric_run, monkeypatch, tmp_path):
+    """world.mcap's colour image of each frame is the log's own JPEG byte for byte and its confidence image the
+    preview predict wrote of that frame; by default fuse decodes no pixel of the frames it places, with its own
+    grid it does."""
+    import schemas.tensor as tensor
+    from schemas import topics
+    from schemas.mcap_io import iter_decoded
+
+    log, run_dir, _ = kubric_run
+    world = {t: {lt: m.data for tt, lt, m in iter_decoded(run_dir / "fuse/video/world.mcap", [t]) if tt == t}
+             for t in (topics.WORLD_IMAGE, topics.WORLD_CONFIDENCE_IMAGE)}
+    source = {lt: m.data for _, lt, m in iter_decoded(log, [topics.CAMERA_IMAGE])}
+    assert len(world[topics.WORLD_IMAGE]) == len(source) > 10
+    assert all(world[topics.WORLD_IMAGE][lt] == data for lt, data in source.items())
+    previews: dict[int, list[bytes]] = {}
+    for path in sorted((run_dir / "predict").glob("chunk-*/pointmaps.mcap")):
+        for _, lt, m in iter_decoded(path, [topics.PRED_CONFIDENCE_IMAGE]):
+            previews.setdefault(lt, []).append(m.data)
+    assert all(data in previews[lt] for lt, data in world[topics.WORLD_CONFIDENCE_IMAGE].items())
+
+    calls = []
+    original = tensor.decode_pixels
+    monkeypatch.setattr(tensor, "decode_pixels", lambda *a: calls.append(1) or original(*a))
+    for sets, decoded in (([], False), (["--set", "fuse.preview_points=500"], True)):
+        work = tmp_path / f"decoded-{decoded}"
+        shutil.copytree(run_dir, work, ignore=shutil.ignore_patterns("fuse"))
+        calls.clear()
+        assert run_cli("run", log, "--out", work, *sets) == 0
+        assert bool(calls) == decoded
+
+
+def test_a_log_without_jpegs_gets_encoded_world_images(tmp_path):
+    """A PNG colour topic (not passed through): fuse encodes each frame as a JPEG of its pixels."""
+    import cv2
+
+    from logfactory import write_video_log
+    from schemas import topics
+    from schemas.mcap_io import iter_decoded
+
+    truth = write_video_log(tmp_path / "png.mcap", 20, "foxglove.png", "foxglove.32FC1", "foxglove", w=64, h=48)
+    run = tmp_path / "run"
+    assert run_cli("run", truth.path, "--out", run, "--predictor", "rgbd-flow", "--progress", "off") == 0
+    images = [(lt, m) for _, lt, m in iter_decoded(run / "fuse/video/world.mcap", [topics.WORLD_IMAGE])]
+    assert [lt for lt, _ in images] == truth.times.tolist()
+    for (_, m), rgb in zip(images, truth.rgb):
+        assert m.format == "jpeg" and m.data[:3] == b"\xff\xd8\xff"
+        got = cv2.cvtColor(cv2.imdecode(np.frombuffer(m.data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        assert got.shape == rgb.shape and np.abs(got.astype(int) - rgb).mean() < 8
+
+
 def test_world_cloud_reuses_predicts_preview_and_a_grid_of_its_own_agrees(kubric_run, tmp_path):
     """By default the world cloud is predict's preview cloud mapped to the world (no map decoded); a grid of
     fuse's own (here predict's size, so the same pixels) decodes those pixels of P_i(i) and colours them from the
@@ -166,6 +216,42 @@ def test_associate_units_start_beside_register_units_they_do_not_read(kubric_run
         for p in sorted((run_dir / st).rglob("*")):
             if p.is_file() and p.name != "manifest.json":
                 assert (work / p.relative_to(run_dir)).read_bytes() == p.read_bytes(), p
+
+
+def test_a_failed_unit_beside_another_stops_the_graph_and_lets_the_running_one_commit(kubric_run, monkeypatch,
+                                                                                      tmp_path, capsys):
+    """register's pair 1 fails while pair 0 runs beside it: one line, exit 1, pair 0 is committed, and nothing
+    that needs pair 1 (associate's pair 1, fuse) runs."""
+    import threading
+
+    from pipeline.errors import InputError
+    from pipeline.store import RunStore
+    from stages.register import RegisterStage
+    from workflows import driver
+
+    log, run_dir, _ = kubric_run
+    failed = threading.Event()
+    reg = RegisterStage.run
+
+    def register(stage, ctx):
+        if ctx.unit == "pair-00001":
+            failed.set()
+            raise InputError("boom in pair 1; fix the input")
+        failed.wait(timeout=60)  # pair 0 is still running when pair 1 fails
+        return reg(stage, ctx)
+
+    monkeypatch.setattr(RegisterStage, "run", register)
+    monkeypatch.setattr(driver, "UNIT_THREADS", 2)
+    work = tmp_path / "failing"
+    shutil.copytree(run_dir, work, ignore=shutil.ignore_patterns("register", "associate", "fuse"))
+    capsys.readouterr()
+    assert run_cli("run", log, "--out", work) == 1
+    err = capsys.readouterr().err.strip()
+    assert "boom in pair 1" in err and err.count("\n") == 0, err
+    store = RunStore(work)
+    assert store.manifest("register", "pair-00000") is not None
+    assert store.manifest("register", "pair-00001") is None
+    assert store.manifest("associate", "pair-00001") is None and store.manifest("fuse", "video") is None
 
 
 def test_pair_units_run_side_by_side_with_the_outputs_of_one_at_a_time(kubric_run, monkeypatch, tmp_path):

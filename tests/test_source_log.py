@@ -163,20 +163,18 @@ def test_read_frames_returns_exactly_the_frames_in_range(tmp_path):
 def test_read_images_keep_a_jpeg_payload_as_it_is_and_decode_as_read_frames(tmp_path, kind):
     """read_images (fuse's world images) hands a JPEG payload on byte for byte (a JPEG that decodes to the same
     pixels, whatever its message's format string says) and decodes any image on demand as read_frames does."""
-    import cv2
-
     truth = write_video_log(tmp_path / "v.mcap", 6, kind)
     log = SourceLog(truth.path)
     t = truth.times
     images = log.read_images(int(t[1]), int(t[4]))
     frames = log.read_frames(int(t[1]), int(t[4]))
     assert [im.log_time_ns for im in images] == [f.log_time_ns for f in frames] == t[1:5].tolist()
+    stored = {m.log_time: m.data for _, _, m in log._iter([log.selection.image_topic])}
     for im, f in zip(images, frames):
         np.testing.assert_array_equal(im.rgb(), f.rgb)
-        if "jpeg" in kind:
-            assert im.jpeg[:3] == b"\xff\xd8\xff"
-            np.testing.assert_array_equal(cv2.cvtColor(cv2.imdecode(np.frombuffer(im.jpeg, np.uint8), cv2.IMREAD_COLOR),
-                                                       cv2.COLOR_BGR2RGB), f.rgb)
+        if "jpeg" in kind:  # the message's payload, byte for byte (the message's other fields around it)
+            assert im.jpeg[:3] == b"\xff\xd8\xff" and im.jpeg in stored[im.log_time_ns]
+            assert len(stored[im.log_time_ns]) - len(im.jpeg) < 200
         else:
             assert im.jpeg is None
     assert log.read_images(int(t[4]), int(t[1])) == []

@@ -233,12 +233,14 @@ UNIT_THREADS = os.cpu_count() or 1
 
 class InProcessExecutor:
     """Runs each submitted task at once, in this process, in the order given (the plan's dependency order).
-    Consecutive ``concurrent_units`` stages run as one dependency graph on up to ``UNIT_THREADS`` threads: a unit
-    starts as soon as the units it reads are committed, so associate's first pairs run beside register's last
-    (a unit's outputs do not depend on what runs beside it). Other units run alone.
+    Consecutive ``concurrent_units`` stages run as one dependency graph on up to ``UNIT_THREADS`` threads: when a
+    thread is free, the earliest unit in plan order whose inputs are committed starts, so every register unit
+    starts before any associate unit and associate's first pairs run beside register's last (a unit's outputs do
+    not depend on what runs beside it). Other units run alone.
 
     Errors propagate as they are (one line for a user error at the CLI) once the units already running have
-    finished; a stage with one unit hands the progress bar to that unit."""
+    finished; a unit that runs alone (no other unit in its stage, or its group of concurrent stages) gets the
+    progress bar."""
 
     def __init__(self, progress: Progress):
         self.progress = progress
@@ -268,29 +270,38 @@ class InProcessExecutor:
 
     def _run_graph(self, group: list[UnitTask], deps: dict[str, list[str]]) -> list[tuple[str, UnitResult]]:
         """The tasks of ``group`` on up to ``UNIT_THREADS`` threads, each once the tasks of ``group`` it depends on
-        are done, the earliest ready one first."""
+        are done; of the ready ones, the earliest in ``group``'s order first."""
+        import heapq
+
         c0, results = time.process_time(), []
-        waiting = list(group)
-        inside = {t.task_key for t in group}
-        finished: set[str] = set()
+        order = {t.task_key: n for n, t in enumerate(group)}
+        blocking = {t.task_key: sum(d in order for d in deps.get(t.task_key, ())) for t in group}
+        dependents: dict[str, list[str]] = {}
+        for t in group:
+            for d in deps.get(t.task_key, ()):
+                if d in order:
+                    dependents.setdefault(d, []).append(t.task_key)
+        ready = [order[k] for k, n in blocking.items() if n == 0]
+        heapq.heapify(ready)
         with ThreadPoolExecutor(min(len(group), UNIT_THREADS), thread_name_prefix="unit") as pool:
             running: set = set()
             try:
-                while waiting or running:
-                    for t in [t for t in waiting if all(d in finished or d not in inside
-                                                        for d in deps.get(t.task_key, ()))]:
-                        if len(running) >= UNIT_THREADS:
-                            break
-                        waiting.remove(t)
-                        running.add(pool.submit(self._run, t, Progress.disabled()))
+                while ready or running:
+                    while ready and len(running) < UNIT_THREADS:
+                        running.add(pool.submit(self._run, group[heapq.heappop(ready)], Progress.disabled()))
                     if not running:
-                        raise RuntimeError(f"units {[t.task_key for t in waiting]} wait for units not submitted")
+                        raise RuntimeError("units wait for units that were not submitted")
                     done, running = wait(running, return_when=FIRST_COMPLETED)
                     for f in done:
                         key, r = f.result()
                         results.append((key, r))
-                        finished.add(key)
                         self.progress.advance()
+                        for k in dependents.get(key, ()):
+                            blocking[k] -= 1
+                            if blocking[k] == 0:
+                                heapq.heappush(ready, order[k])
+                if len(results) < len(group):
+                    raise RuntimeError("units wait for units that were not submitted")
             except BaseException:  # a failed unit or Ctrl-C: start no other, let the running ones commit
                 pool.shutdown(wait=True, cancel_futures=True)
                 raise

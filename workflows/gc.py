@@ -61,8 +61,9 @@ def human_bytes(n: int) -> str:
 
 
 def kept_pairs(chunk: tuple[int, int], track_every: int) -> set[tuple[int, int]]:
-    """The maps the results need in one chunk: every P_i(i) (fuse, with any ``fuse.frame_source``, and the
-    reference every kept qdelta map is coded against), the reference row P_s(t) (fuse, associate, dense tracks)
+    """The maps the results need in one chunk: every P_i(i) (dense world points, ``stages.io.world``; fuse's own
+    preview grid with any ``fuse.frame_source``; the reference every kept qdelta map is coded against), the
+    reference row P_s(t) (fuse, associate, dense tracks)
     and the ``track_every`` rows P_f(t), t >= f (dense tracks, tracking eval): ``required_pairs`` without the
     overlap blocks, which only register reads."""
     return set(required_pairs(chunk, None, None, track_every))

@@ -13,5 +13,3 @@ register:
   method: static-irls
 associate:
   refine: se3
-fuse:
-  preview_points: 4000

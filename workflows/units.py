@@ -56,7 +56,7 @@ class UnitResult:
     skipped: bool = False             # not run because an upstream unit failed
     seconds: float = 0.0
     cpu_seconds: float = 0.0          # CPU time of the process that ran it (all its threads) while it ran; units
-                                      # run side by side in one process share their stage's by wall time
+                                      # run side by side in one process share their group's by wall time
     started_unix: float = 0.0
     finished_unix: float = 0.0
     worker: str = ""

@@ -335,11 +335,16 @@ def read_own_previews(path: Path, frames: list[int], pool: ThreadPoolExecutor,
 
     from schemas.tensor import decode_pixels
 
+    from google.protobuf.message import DecodeError
+
     wanted = {topics.PRED_CONFIDENCE_IMAGE} | ({topics.PRED_CLOUD} if pixels is None else set())
     with open(path, "rb") as fh:
         index, offsets = open_index(fh, path)
         where = {(kind, i): (lt, n) for kind, i, t, lt, n in index if i == t}
-        by_time = summary_topic_chunks(fh, wanted)
+        try:
+            by_time = summary_topic_chunks(fh, wanted)
+        except (*UNREADABLE, UnicodeDecodeError) as e:
+            raise corrupt(path, "its summary", e) from e
 
         def message(cls, record):
             msg = cls()
@@ -361,13 +366,14 @@ def read_own_previews(path: Path, frames: list[int], pool: ThreadPoolExecutor,
                 idx = pixels(H, W)
                 (c,) = chunk_payloads(records["confidence"])
                 return FramePreview(decode_pixels(p, idx), None, idx, decode_tensor(c)[0].reshape(-1)[idx], image)
-            except UNREADABLE as e:
+            except (*UNREADABLE, DecodeError) as e:
                 raise corrupt(path, f"the preview of frame {i}", e) from e
 
         futures = {}
         for i in frames:
             if ("points", i) not in where or ("confidence", i) not in where:
-                raise ArtifactError(f"{path} has no P_{i}({i}); rerun `longdpm run` to recompute predict")
+                raise ArtifactError(f"{path} has no P_{i}({i}); delete {path.parent} and rerun `longdpm run` to "
+                                    "recompute it")
             lt = where[("points", i)][0]
             chunks = {"image": by_time[topics.PRED_CONFIDENCE_IMAGE].get(lt)}
             if pixels is None:
@@ -375,8 +381,8 @@ def read_own_previews(path: Path, frames: list[int], pool: ThreadPoolExecutor,
             else:
                 chunks.update({kind: offsets[where[(kind, i)][1]] for kind in ("points", "confidence")})
             if None in chunks.values():
-                raise ArtifactError(f"{path} has no Foxglove preview of frame {i}; rerun `longdpm run` to "
-                                    "recompute predict")
+                raise ArtifactError(f"{path} has no Foxglove preview of frame {i}; delete {path.parent} and rerun "
+                                    "`longdpm run` to recompute it")
             futures[i] = pool.submit(job, i, {kind: _read_record(fh, off, path, f"{kind} of frame {i}")
                                               for kind, off in chunks.items()})
         return futures

@@ -190,14 +190,25 @@ class SourceLog:
             if not start_ns <= message.log_time <= end_ns:
                 continue
             jpeg = None
-            if info.schema_name in COMPRESSED_SCHEMAS:
-                try:
-                    data = payload(self._decoder(info.id)(message.data))
-                except Exception as exc:
-                    raise self._undecodable(topic, info.schema_name, message.log_time, exc) from exc
-                jpeg = data if data[:3] == b"\xff\xd8\xff" else None  # the JPEG start-of-image marker
-            out.append(SourceImage(int(message.log_time), jpeg, partial(self._decode, topic, message)))
+            try:
+                msg = self._decoder(info.id)(message.data)
+                if info.schema_name in COMPRESSED_SCHEMAS:
+                    data = payload(msg)
+                    jpeg = data if data[:3] == b"\xff\xd8\xff" else None  # the JPEG start-of-image marker
+            except Exception as exc:
+                raise self._undecodable(topic, info.schema_name, message.log_time, exc) from exc
+            out.append(SourceImage(int(message.log_time), jpeg, partial(self._colour, msg, message.log_time)))
         return out
+
+    def _colour(self, msg: Any, log_time: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of a decoded message of the image topic."""
+        info = self._channels[self.selection.image_topic]
+        try:
+            return colour_array(msg, info.schema_name)
+        except InputError:
+            raise
+        except Exception as exc:
+            raise self._undecodable(info.topic, info.schema_name, log_time, exc) from exc
 
     def image_size(self) -> tuple[int, int]:
         """(width, height) of the first frame."""
