@@ -49,6 +49,42 @@ def test_tuned_process_reuses_large_blocks_instead_of_faulting_them_in_again():
     assert tuned["faults"] < 3 * pages       # the first round, then reused
 
 
+THREAD_PROBE = """
+import json, resource, sys, threading
+import numpy as np
+from pipeline import allocator
+tuned = allocator.tune() if sys.argv[1] == "tune" else False
+hold = threading.Event()
+neighbour = threading.Thread(target=hold.wait)  # a busy thread holds its arena, as a stage's neighbours do
+neighbour.start()
+maps = [np.ones(518 * 518 * 3, np.float32) for _ in range(8)]  # a previous stage's maps, freed on this thread
+del maps
+faults = []
+def decode():  # a new decode thread of the next stage allocates maps of the same size
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    maps = [np.ones(518 * 518 * 3, np.float32) for _ in range(8)]
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+worker = threading.Thread(target=decode)
+worker.start(); worker.join(); hold.set(); neighbour.join()
+print(json.dumps({"tuned": tuned, "faults": faults[0]}))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_a_new_thread_reuses_what_another_thread_freed():
+    """With ARENA_MAX arenas the threads share, a new thread's maps reuse what the main thread freed; with glibc's
+    default a new thread gets an arena of its own and faults every page in."""
+    def run(mode: str) -> dict:
+        clean = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
+        out = subprocess.run([sys.executable, "-c", THREAD_PROBE, mode], env=clean, check=True, capture_output=True,
+                             text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+        return json.loads(out.stdout)
+
+    pages = 8 * MAP_BYTES // 4096
+    plain, tuned = run("plain"), run("tune")
+    assert tuned["tuned"] and plain["faults"] > 0.9 * pages and tuned["faults"] < 0.2 * pages, (plain, tuned)
+
+
 def test_the_users_malloc_settings_win():
     assert probe("tune", MALLOC_TRIM_THRESHOLD_="131072")["tuned"] is False
     assert probe("tune", GLIBC_TUNABLES="glibc.malloc.arena_max=2")["tuned"] is False
