@@ -40,7 +40,7 @@ def cuda_devices() -> int:
 
 
 def nanny_environ() -> dict[str, str | None]:
-    """The MALLOC_*_ variables each worker starts with (None: not set by the nanny).
+    """The MALLOC_* variables of ``allocator.environ`` each worker starts with (None: not set by the nanny).
 
     Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 in every worker, which turns off glibc's adaptive mmap
     threshold: each large temporary array is then mapped and unmapped again, and predict ran 1.7x slower in a

@@ -2,7 +2,8 @@
 #   DASK_CONFIG=/opt/longdpm/workflows/dask dask worker tcp://SCHED:8786 --nthreads 1 --resources "CPU=1"
 # The nanny's default MALLOC_TRIM_THRESHOLD_=65536 turns off glibc's adaptive mmap threshold, and longdpm's
 # stages ran 1.7x slower with it (docs/benchmarks.md). These are the settings `longdpm` itself and the local
-# cluster of `longdpm batch` run with (pipeline/allocator.py): freed multi-MB arrays stay in the heap for reuse.
+# cluster of `longdpm batch` run with (pipeline/allocator.py): freed multi-MB arrays stay in the heap for reuse,
+# in at most two malloc arenas.
 distributed:
   nanny:
     pre-spawn-environ:
