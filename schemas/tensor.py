@@ -67,13 +67,15 @@ def _shuffle(a: np.ndarray) -> bytes:
     return np.ascontiguousarray(a).view(np.uint8).reshape(-1, 2).T.tobytes()
 
 
-def _unshuffle(buf, offset: int, dtype: str, shape: list[int]) -> np.ndarray:
+def _unshuffle(buf, offset: int, dtype: str, shape: list[int], elements: np.ndarray | None = None) -> np.ndarray:
+    """The byte-shuffled 2-byte array of ``shape`` (:func:`_shuffle`), or only its flat ``elements`` (n,)."""
     n = int(np.prod(shape, dtype=np.int64))
     planes = np.frombuffer(buf, dtype=np.uint8, count=2 * n, offset=offset).reshape(2, -1)
-    out = planes[1].astype("<u2")  # high << 8 | low: whole-plane integer passes, twice as fast as byte scatter
+    hi, lo = (planes[1], planes[0]) if elements is None else (planes[1][elements], planes[0][elements])
+    out = hi.astype("<u2")  # high << 8 | low: whole-plane integer passes, twice as fast as byte scatter
     out <<= 8
-    out |= planes[0]
-    return out.view(dtype).reshape(shape)
+    out |= lo
+    return out.view(dtype).reshape(shape) if elements is None else out.view(dtype)
 
 
 # After zstd a wide exception costs about 3 bytes (its index does not compress), while dropping the high-byte
@@ -252,7 +254,7 @@ def _decode_rays(data, off: int, header: dict[str, Any], pixels: np.ndarray | No
         rx, ry = _ray_planes(np.asarray(header["K"]), shape)
     else:  # the same operations on those pixels' elements (ray planes: the same float64 formula per pixel)
         n = shape[0] * shape[1]
-        planes = _unshuffle_at(data, off, "<u2", 3 * n, (np.arange(3)[:, None] * n + pixels).ravel()).reshape(3, -1)
+        planes = _unshuffle(data, off, "<u2", [3, n], (np.arange(3)[:, None] * n + pixels).ravel()).reshape(3, -1)
         rx, ry = _ray_planes(np.asarray(header["K"]), shape, pixels)
     z = _f16_to_f32(planes[0])
     eps = np.float32(header["eps"])
@@ -262,15 +264,6 @@ def _decode_rays(data, off: int, header: dict[str, Any], pixels: np.ndarray | No
     for i in range(3):
         out[..., i] = T[i, 0] * X[0] + T[i, 1] * X[1] + T[i, 2] * X[2] + T[i, 3]
     return out
-
-
-def _unshuffle_at(buf, offset: int, dtype: str, count: int, elements: np.ndarray) -> np.ndarray:
-    """Elements ``elements`` of a byte-shuffled 2-byte array of ``count`` elements (:func:`_unshuffle`'s values)."""
-    planes = np.frombuffer(buf, dtype=np.uint8, count=2 * count, offset=offset).reshape(2, -1)
-    out = planes[1][elements].astype("<u2")
-    out <<= 8
-    out |= planes[0][elements]
-    return out.view(dtype)
 
 
 def decode_pixels(data: bytes, pixels: np.ndarray) -> np.ndarray:
@@ -290,7 +283,7 @@ def decode_pixels(data: bytes, pixels: np.ndarray) -> np.ndarray:
         return np.frombuffer(data, "<f4", count=n * c, offset=off).reshape(n, c)[pixels].astype(np.float32)
     if codec == "f16s":
         elements = (pixels[:, None] * c + np.arange(c)).ravel()
-        return _f16_to_f32(_unshuffle_at(data, off, "<u2", n * c, elements)).reshape(len(pixels), c)
+        return _f16_to_f32(_unshuffle(data, off, "<u2", [n, c], elements)).reshape(len(pixels), c)
     if codec == "rays":
         return _decode_rays(data, off, header, pixels)
     return decode_tensor(data)[0].reshape(n, c)[pixels].astype(np.float32)  # the others: the whole map

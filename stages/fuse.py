@@ -106,7 +106,7 @@ class FuseStage(Stage):
         # the world cloud is predict's preview cloud mapped to the world, unless it is another grid or filtered
         n_preview = p.preview_points
         if n_preview is None and p.preview_min_confidence > 0:
-            n_preview = int(ctx.store.manifest("predict", "chunk-00000").params.get("preview_points", 4000))
+            n_preview = int(ctx.store.manifest("predict", "chunk-00000").params["preview_points"])
         grid = None if n_preview is None else (lambda h, w: preview_indices(h, w, n_preview))
 
         def start(k: int, static: bool, pool: ThreadPoolExecutor) -> tuple:

@@ -289,8 +289,6 @@ class InProcessExecutor:
                 while ready or running:
                     while ready and len(running) < UNIT_THREADS:
                         running.add(pool.submit(self._run, group[heapq.heappop(ready)], Progress.disabled()))
-                    if not running:
-                        raise RuntimeError("units wait for units that were not submitted")
                     done, running = wait(running, return_when=FIRST_COMPLETED)
                     for f in done:
                         key, r = f.result()

@@ -17,9 +17,9 @@ import json
 import struct
 import threading
 from collections import deque
-from dataclasses import dataclass
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -332,10 +332,9 @@ def read_own_previews(path: Path, frames: list[int], pool: ThreadPoolExecutor,
     and of C_i(i)."""
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud
+    from google.protobuf.message import DecodeError
 
     from schemas.tensor import decode_pixels
-
-    from google.protobuf.message import DecodeError
 
     wanted = {topics.PRED_CONFIDENCE_IMAGE} | ({topics.PRED_CLOUD} if pixels is None else set())
     with open(path, "rb") as fh:

@@ -68,17 +68,20 @@ class Frame:
     K: np.ndarray | None
 
 
-@dataclass(frozen=True)
+@dataclass
 class SourceImage:
     """One colour message of the log (:meth:`SourceLog.read_images`): ``jpeg`` its payload when it is a JPEG file
-    (else None); ``rgb()`` decodes it to (H, W, 3) uint8 RGB."""
+    (else None); ``rgb()`` decodes it to (H, W, 3) uint8 RGB, once."""
 
     log_time_ns: int
     jpeg: bytes | None
     _decode: Callable[[], np.ndarray]
+    _rgb: np.ndarray | None = None
 
     def rgb(self) -> np.ndarray:
-        return self._decode()
+        if self._rgb is None:
+            self._rgb = self._decode()
+        return self._rgb
 
 
 @dataclass(frozen=True)
